@@ -1,0 +1,23 @@
+"""circumnav-jax: cooperative circumnavigation of a moving target by quadrotors with onboard sensing.
+
+Importing the package is cheap and changes no global JAX configuration: x64 is enabled by
+the entry points (CLI, studies), never on import. Submodules are loaded on first use.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+__version__ = "0.1.0"
+
+_SUBMODULES = (
+    "scenario", "smallmat", "dynamics", "sensors", "uwb_preprocessing", "relative_kf", "rls",
+    "relative_filters", "simulation", "montecarlo", "metrics", "numpy_reference", "bench", "cli",
+    "studies",
+)
+
+
+def __getattr__(name):
+    if name in _SUBMODULES:
+        return importlib.import_module(f"{__name__}.{name}")
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

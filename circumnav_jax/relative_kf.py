@@ -1,0 +1,312 @@
+"""Relative-localization Kalman filters between two quadrotors (paper Sec. IV-A).
+
+Three filters share one step with static switches:
+
+* :func:`classical_kf` -- eq:relative_measurement_uav with the *measured* delta_ij in H
+  (paper Sec. V-A, "approximating the true values with direct measurements").
+* :func:`modified_kf` -- the paper's filter, eq:relative_measurement_cov ...
+  eq:correctKFM: R[0, 0] is inflated by tanh(a k) * pbar' Sigma_delta pbar.
+* :func:`bias_compensated_kf` -- this project's filter, which removes the bias instead
+  of only inflating R (derivation in its docstring).
+
+State x_ij = [p_ij, v_ij] (relative position and velocity, planar, globally aligned
+axes). Each filter is an ``init`` / ``step`` pair of pure functions, written for one
+unbatched pair and vmapped by the caller; the covariance update is the Joseph form of
+eq:correctKFM, symmetrised. Matrices are written out as scalar expressions
+(:mod:`circumnav_jax.smallmat`) so the block structure of
+H = [[delta', 0], [0, dt I]] costs nothing and vmapped trials fuse.
+
+Non-finite inputs: a NaN/inf range (this step's or the previous one) or displacement
+skips the update (prediction only), a non-finite u_ij is replaced by 0 in the
+prediction; both are flagged in ``Info.status``. The state is never poisoned.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import jax.numpy as jnp
+
+from . import smallmat as sm
+from .scenario import RelFilterParams
+
+__all__ = [
+    "RelInputs", "RelState", "RelInfo", "RelativeFilter",
+    "STATUS_OK", "STATUS_NO_PREVIOUS_RANGE", "STATUS_NONFINITE_INPUT",
+    "classical_kf", "modified_kf", "bias_compensated_kf",
+]
+
+STATUS_OK = 0
+"""The measurement update ran."""
+STATUS_NO_PREVIOUS_RANGE = 1
+"""No finite d_{k-1} yet (first step or after a lost range): prediction only."""
+STATUS_NONFINITE_INPUT = 2
+"""A non-finite range, displacement or u this step: prediction only (u -> 0 if it was u)."""
+
+
+class RelInputs(NamedTuple):
+    """What quadrotor i has at step k for neighbour j.
+
+    d: UWB range d_ij,k after Algorithm 1 (m).
+    delta: relative VIO displacement delta_ij,k = delta_i,k - delta_j,k (2,), eq:relative_displacement.
+    u_prev: relative control u_ij,k-1 = u_i,k-1 - u_j,k-1 (2,), exchanged over the network.
+    """
+
+    d: jnp.ndarray
+    delta: jnp.ndarray
+    u_prev: jnp.ndarray
+
+
+class RelState(NamedTuple):
+    """x: posterior [p_ij, v_ij] (4,); P: posterior covariance (4, 4);
+    d_prev: the previous range d_ij,k-1 (NaN before the first); k: steps taken."""
+
+    x: jnp.ndarray
+    P: jnp.ndarray
+    d_prev: jnp.ndarray
+    k: jnp.ndarray
+
+
+class RelInfo(NamedTuple):
+    """Per-step diagnostics (not carried).
+
+    innovation: z - H xbar (3,) for the KFs, (1,) for RLS.
+    S: innovation covariance H P^- H' + Sigma_k.
+    nis: innovation' S^-1 innovation (0 when no update ran).
+    updated: whether the measurement update ran.
+    status: one of the STATUS_* codes.
+    """
+
+    innovation: jnp.ndarray
+    S: jnp.ndarray
+    nis: jnp.ndarray
+    updated: jnp.ndarray
+    status: jnp.ndarray
+
+
+class RelativeFilter(NamedTuple):
+    """An (init, step) pair, in the style of optax's GradientTransformation.
+
+    init(params) -> RelState
+    step(state, inputs, params) -> (RelState, RelInfo)
+    """
+
+    init: Callable
+    step: Callable
+    name: str
+
+
+def _init(params: RelFilterParams) -> RelState:
+    """xhat_0 = 0 (paper Sec. V-A), P_0 = p0 I, no previous range."""
+    p0 = jnp.asarray(params.p0)
+    dtype = jnp.result_type(p0, jnp.asarray(params.q))
+    return RelState(
+        x=jnp.zeros(4, dtype),
+        P=p0.astype(dtype) * jnp.eye(4, dtype=dtype),
+        d_prev=jnp.full((), jnp.nan, dtype),
+        k=jnp.zeros((), dtype),
+    )
+
+
+def predict(x, P, u, q, dt):
+    """eq:predictKFM on nested lists: xbar = A xhat + B u, P^- = A P^+ A' + Q.
+
+    A = [[I, dt I], [0, I]], B = [0; dt I] (eq:dynamic_uav).
+    """
+    xb = [x[0] + dt * x[2], x[1] + dt * x[3], x[2] + dt * u[0], x[3] + dt * u[1]]
+    A = [[1.0, sm.ZERO, dt, sm.ZERO],
+         [sm.ZERO, 1.0, sm.ZERO, dt],
+         [sm.ZERO, sm.ZERO, 1.0, sm.ZERO],
+         [sm.ZERO, sm.ZERO, sm.ZERO, 1.0]]
+    Pm = sm.symmetrize_upper(sm.mm(sm.mm(A, P), sm.T(A)))
+    Pm = [[Pm[i][j] + q[i] if i == j else Pm[i][j] for j in range(4)] for i in range(4)]
+    return xb, Pm
+
+
+def joseph_update(xb, Pm, z, H, R):
+    """eq:correctKFM in Joseph form, symmetrised.
+
+    K = P^- H' (H P^- H' + R)^-1, xhat = xbar + K (z - H xbar),
+    P^+ = (I - K H) P^- (I - K H)' + K R K'.
+    Returns (xhat, P^+, innovation, S, S^-1) as nested lists.
+    """
+    PHt = sm.mm(Pm, sm.T(H))
+    S = sm.add(sm.mm(H, PHt), R)
+    Si = sm.inv3_sym(S)
+    K = sm.mm(PHt, Si)
+    innov = [z[m] - sm.mm(H, sm.vec(xb))[m][0] for m in range(3)]
+    xs = [xb[i] + sm.mm(K, sm.vec(innov))[i][0] for i in range(4)]
+    IKH = sm.sub(sm.eye(4), sm.mm(K, H))
+    M = sm.mm(IKH, Pm)
+    KR = sm.mm(K, R)
+    Ps = [[None] * 4 for _ in range(4)]
+    for i in range(4):
+        for j in range(i, 4):
+            v = sm.mm([M[i]], sm.vec(IKH[j]))[0][0]
+            v = v + sm.mm([KR[i]], sm.vec(K[j]))[0][0]
+            Ps[i][j] = Ps[j][i] = v
+    return xs, Ps, innov, S, Si
+
+
+def _errors_in_variables_correction(xs, Ps, delta, sig_d, r0):
+    """Bias-compensation step of :func:`bias_compensated_kf` (see its docstring).
+
+    P_bc = P_s + C W C',  W = (r0 I - Sigma P_pp)^-1 Sigma,  C = P_s[:, :2],
+    x_bc = x_s + P_bc[:, :2] Sigma (p_s - delta) / r0,
+    with Sigma damped by gamma = min(1, r0 / (2 lambda_max(Sigma P_pp))) so that
+    r0 I - Sigma P_pp stays well conditioned (gamma = 1 in all the paper's set-ups).
+    """
+    Ppp = [[Ps[0][0], Ps[0][1]], [Ps[1][0], Ps[1][1]]]
+    # lambda_max of Sigma P_pp (real, >= 0: a product of two PSD matrices)
+    SP = [[sig_d[0] * Ppp[0][0], sig_d[0] * Ppp[0][1]], [sig_d[1] * Ppp[1][0], sig_d[1] * Ppp[1][1]]]
+    tr = SP[0][0] + SP[1][1]
+    det = SP[0][0] * SP[1][1] - SP[0][1] * SP[1][0]
+    lam = 0.5 * (tr + jnp.sqrt(jnp.maximum(tr * tr - 4.0 * det, 0.0)))
+    gamma = jnp.minimum(1.0, r0 / (2.0 * jnp.maximum(lam, 1e-300)))
+    s = [gamma * sig_d[0], gamma * sig_d[1]]
+    Aw = [[r0 - s[0] * Ppp[0][0], -s[0] * Ppp[0][1]], [-s[1] * Ppp[1][0], r0 - s[1] * Ppp[1][1]]]
+    Ai = sm.inv2(Aw)
+    W = [[Ai[0][0] * s[0], Ai[0][1] * s[1]], [Ai[1][0] * s[0], Ai[1][1] * s[1]]]
+    W = [[W[0][0], 0.5 * (W[0][1] + W[1][0])], [0.5 * (W[0][1] + W[1][0]), W[1][1]]]
+    C = [[Ps[i][0], Ps[i][1]] for i in range(4)]
+    CW = sm.mm(C, W)
+    Pbc = [[None] * 4 for _ in range(4)]
+    for i in range(4):
+        for j in range(i, 4):
+            Pbc[i][j] = Pbc[j][i] = Ps[i][j] + CW[i][0] * C[j][0] + CW[i][1] * C[j][1]
+    g = [s[0] * (xs[0] - delta[0]) / r0, s[1] * (xs[1] - delta[1]) / r0]
+    xbc = [xs[i] + Pbc[i][0] * g[0] + Pbc[i][1] * g[1] for i in range(4)]
+    return xbc, Pbc
+
+
+def _make_step(dt: float, inflate: bool, compensate: bool):
+    def step(state: RelState, inputs: RelInputs, params: RelFilterParams):
+        dtype = state.x.dtype
+        q = jnp.asarray(params.q, dtype)
+        sig = jnp.asarray(params.sigma_star, dtype)
+        sig_d = jnp.asarray(params.sigma_delta, dtype)
+        d = jnp.asarray(inputs.d, dtype)
+        delta = jnp.asarray(inputs.delta, dtype)
+        u = jnp.asarray(inputs.u_prev, dtype)
+
+        finite_u = jnp.all(jnp.isfinite(u))
+        finite_now = jnp.isfinite(d) & jnp.all(jnp.isfinite(delta)) & finite_u
+        have_prev = jnp.isfinite(state.d_prev)
+        valid = finite_now & have_prev
+        # sanitise before any arithmetic so neither values nor gradients see NaN
+        u_s = jnp.where(finite_u, u, 0.0)
+        d_s = jnp.where(valid, d, 1.0)
+        dp_s = jnp.where(valid, state.d_prev, 1.0)
+        del_s = jnp.where(valid, delta, 0.0)
+
+        x = [state.x[i] for i in range(4)]
+        P = sm.to_lists(state.P)
+        xb, Pm = predict(x, P, [u_s[0], u_s[1]], [q[i] for i in range(4)], dt)
+
+        k = state.k + 1.0
+        dl = [del_s[0], del_s[1]]
+        dd = dl[0] * dl[0] + dl[1] * dl[1]
+        if compensate:
+            # p_k' delta* = (d_k^2 - d_{k-1}^2 + ||delta*||^2) / 2, E||delta||^2 = ||delta*||^2 + tr
+            y = 0.5 * (d_s * d_s - dp_s * dp_s + dd - (sig_d[0] + sig_d[1]))
+        else:
+            y = 0.5 * (d_s * d_s - dp_s * dp_s - dd)  # the paper's y_ij,k
+        xi = [dl[0] + dt * dt * u_s[0], dl[1] + dt * dt * u_s[1]]
+        z = [y, xi[0], xi[1]]
+        H = [[dl[0], dl[1], sm.ZERO, sm.ZERO],
+             [sm.ZERO, sm.ZERO, dt, sm.ZERO],
+             [sm.ZERO, sm.ZERO, sm.ZERO, dt]]
+        r0 = sig[0]
+        if inflate:  # eq:relative_measurement_covariance
+            r0 = r0 + jnp.tanh(params.a * k) * (sig_d[0] * xb[0] * xb[0] + sig_d[1] * xb[1] * xb[1])
+        if compensate:
+            m0, m1 = xb[0] - dl[0], xb[1] - dl[1]
+            r0 = r0 + (sig_d[0] * (m0 * m0 + Pm[0][0]) + sig_d[1] * (m1 * m1 + Pm[1][1])
+                       + 0.5 * (sig_d[0] * sig_d[0] + sig_d[1] * sig_d[1]))
+        R = [[r0, sm.ZERO, sm.ZERO], [sm.ZERO, sig[1], sm.ZERO], [sm.ZERO, sm.ZERO, sig[2]]]
+        xs, Ps, innov, S, Si = joseph_update(xb, Pm, z, H, R)
+        if compensate:
+            xs, Ps = _errors_in_variables_correction(xs, Ps, dl, [sig_d[0], sig_d[1]], r0)
+        nis = sm.quad_form(innov, Si)
+
+        x_pred = jnp.stack(xb)
+        P_pred = sm.to_array(Pm, d_s)
+        x_new = jnp.where(valid, jnp.stack(xs), x_pred)
+        P_new = jnp.where(valid, sm.to_array(Ps, d_s), P_pred)
+        status = jnp.where(
+            ~finite_now, STATUS_NONFINITE_INPUT, jnp.where(have_prev, STATUS_OK, STATUS_NO_PREVIOUS_RANGE)
+        ).astype(jnp.int32)
+        new_state = RelState(x=x_new, P=P_new, d_prev=d, k=k)
+        info = RelInfo(
+            innovation=jnp.where(valid, jnp.stack(innov), 0.0),
+            S=sm.to_array(S, d_s),
+            nis=jnp.where(valid, nis, 0.0),
+            updated=valid,
+            status=status,
+        )
+        return new_state, info
+
+    return step
+
+
+def classical_kf(dt: float = 0.1) -> RelativeFilter:
+    """Classical KF: eq:predictKFM / eq:correctKFM with Sigma_k = Sigma*_ij.
+
+    The measurement model eq:relative_measurement_uav is used with the measured
+    delta_ij,k in place of delta*_ij,k (paper Sec. V-A), y_ij,k = (d_k^2 - d_{k-1}^2 -
+    ||delta_ij,k||^2) / 2 and xi_ij,k = delta_ij,k + dt^2 u_ij,k-1.
+
+    Args:
+      dt: filter period (static).
+    """
+    return RelativeFilter(_init, _make_step(dt, inflate=False, compensate=False), "kf")
+
+
+def modified_kf(dt: float = 0.1) -> RelativeFilter:
+    """The paper's modified KF (eq:relative_measurement_cov ... eq:correctKFM).
+
+    Same as :func:`classical_kf` but Sigma_ij,k = tanh(a k) diag(pbar' Sigma_delta pbar,
+    0, 0) + Sigma*_ij (eq:relative_measurement_covariance), with pbar the prior position.
+    With a -> 0 or Sigma_delta = 0 it is exactly the classical KF (DESIGN pitfall 3).
+    """
+    return RelativeFilter(_init, _make_step(dt, inflate=True, compensate=False), "modified_kf")
+
+
+def bias_compensated_kf(dt: float = 0.1) -> RelativeFilter:
+    r"""Bias-compensated KF (this project's derivation; DESIGN pitfall 4).
+
+    Derivation. Write delta = delta* + mu, mu ~ N(0, Sigma) (Sigma = Sigma_delta), and
+    p = p_ij,k. Exact geometry gives d_k^2 - d_{k-1}^2 = 2 p' delta* - ||delta*||^2, so
+
+    1. the paper's y = (d_k^2 - d_{k-1}^2 - ||delta||^2)/2 equals p_{k-1}' delta* (not
+       p_k' delta*) plus -delta*'mu - (||mu||^2)/2: a one-step lag of the position and
+       a mean offset -tr(Sigma)/2. We use instead the unbiased pseudo-measurement
+       ytilde = (d_k^2 - d_{k-1}^2 + ||delta||^2 - tr Sigma)/2, for which
+       ytilde - delta' p = -(p - delta*)' mu + (||mu||^2 - tr Sigma)/2 + (range noise)
+       has zero mean;
+    2. its variance (with p - delta* replaced by the prior pbar - delta, and the prior
+       uncertainty of pbar included) is
+       r = Sigma*_0 + (pbar - delta)' Sigma (pbar - delta) + tr(Sigma P^-_pp) + tr(Sigma^2)/2,
+       which replaces the paper's tanh(a k) heuristic inflation (no tuning rate);
+    3. errors in variables: the regressor delta in H is correlated with that noise,
+       E[delta (ytilde - delta' p)] = -Sigma (p - delta*), which is what shrinks the
+       classical estimate toward zero ("inside the ground-truth circle", Fig. 5). The
+       corrected score (Deming / corrected least squares)
+       J(p) = [(ytilde - delta' p)^2 - (p - delta)' Sigma (p - delta)] / r
+       has a zero-mean gradient at the truth. Minimising
+       (x - xbar)' (P^-)^-1 (x - xbar) + J(p) + (xi rows as usual) gives the normal
+       equations (Lambda - E' Sigma E / r) x = Lambda x_s - E' Sigma delta / r, where
+       x_s, P_s = Lambda^-1 are the ordinary Joseph-form update with R = diag(r,
+       Sigma*_1, Sigma*_2) and E = [I_2, 0] selects p. By Woodbury,
+       P_bc = P_s + C W C',  C = P_s E',  W = (r Sigma^-1 - P_s,pp)^-1 = (r I - Sigma P_s,pp)^-1 Sigma,
+       x_bc = x_s + P_bc E' Sigma (p_s - delta) / r.
+       The correction removes the expected shrinkage each step; over many steps the
+       accumulated information sum(delta delta' - Sigma)/r is unbiased for
+       sum(delta* delta*')/r. If r I - Sigma P_pp approached singular (large P with large
+       Sigma), Sigma is damped by gamma = min(1, r / (2 lambda_max(Sigma P_pp))).
+
+    The y-row noise is also correlated with the xi rows (both contain mu); that
+    cross-covariance is neglected, as in the paper. Whether this filter beats the
+    modified KF is measured by the relative-localization study, not assumed.
+    """
+    return RelativeFilter(_init, _make_step(dt, inflate=False, compensate=True), "bias_compensated_kf")

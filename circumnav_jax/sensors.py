@@ -1,0 +1,64 @@
+"""Simulated onboard sensors: raw UWB ranges (200 Hz) and VIO displacements (eq:vio).
+
+UWB: the true range at each raw sample time plus Gaussian noise, NLOS-like positive
+outliers (probability ``uwb_outlier_prob``, +U(low, high) m) and an optional
+time-correlated error (Ornstein-Uhlenbeck, per link). Within a filter period the
+positions move linearly, which is exact for the discrete double integrator
+(p_k = p_{k-1} + dt v_{k-1}).
+
+VIO: delta_i,k = p_i,k - p_i,k-1 + mu_i,k (eq:vio), mu white with ``vio_sigma`` per axis,
+plus an optional constant velocity bias (drift) per agent and trial.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from .scenario import NoiseParams
+
+__all__ = ["uwb_raw_ranges", "ou_bias_path", "vio_displacement"]
+
+
+def ou_bias_path(key, b0, n, dt_uwb, noise: NoiseParams):
+    """n samples of the correlated range error b_{m+1} = phi b_m + sqrt(1 - phi^2) sigma_b eps.
+
+    Returns (b_last, path (n,)). With uwb_bias_sigma = 0 the path is zero.
+    """
+    phi = jnp.exp(-dt_uwb / noise.uwb_bias_tau)
+    eps = jax.random.normal(key, (n,), dtype=b0.dtype)
+    scale = jnp.sqrt(1.0 - phi * phi) * noise.uwb_bias_sigma
+
+    def body(b, e):
+        b = phi * b + scale * e
+        return b, b
+
+    return jax.lax.scan(body, b0, eps, unroll=True)
+
+
+def uwb_raw_ranges(key, p_prev, p_now, bias_path, noise: NoiseParams):
+    """Raw ranges over one filter period: samples n = 1..R at t_{k-1} + n dt / R.
+
+    Args:
+      key: PRNG key for this link and period.
+      p_prev, p_now: relative position p_ij at t_{k-1} and t_k (2,).
+      bias_path: correlated error at the R sample times (R,).
+    Returns:
+      (R,) raw ranges; the last sample is at t_k.
+    """
+    R = bias_path.shape[0]
+    dtype = p_now.dtype
+    frac = jnp.arange(1, R + 1, dtype=dtype) / R
+    p = p_prev[None, :] + frac[:, None] * (p_now - p_prev)[None, :]
+    true = jnp.sqrt(jnp.sum(p * p, axis=-1))
+    k1, k2, k3 = jax.random.split(key, 3)
+    gauss = noise.uwb_sigma * jax.random.normal(k1, (R,), dtype)
+    is_out = jax.random.uniform(k2, (R,), dtype) < noise.uwb_outlier_prob
+    out = jax.random.uniform(k3, (R,), dtype, noise.uwb_outlier_low, noise.uwb_outlier_high)
+    return true + gauss + bias_path + jnp.where(is_out, out, 0.0)
+
+
+def vio_displacement(key, p_prev, p_now, vel_bias, dt, noise: NoiseParams):
+    """delta_i,k = p_i,k - p_i,k-1 + dt * bias_i + mu_i,k for positions of shape (..., 2)."""
+    mu = noise.vio_sigma * jax.random.normal(key, p_now.shape, p_now.dtype)
+    return p_now - p_prev + dt * vel_bias + mu

@@ -1,0 +1,150 @@
+"""Small dense matrices as nested Python lists of scalars, with structural zeros.
+
+Why this exists: the relative filters work on 4x4 covariances and 3x3 innovation
+covariances, run over thousands of trials with ``vmap``. XLA on CPU handles batched
+tiny ``dot_general`` and ``solve`` badly (well under 1 M filter-steps/s), while the same
+arithmetic written as scalar expressions becomes a handful of fused elementwise loops over
+the trial axis (several M filter-steps/s). Writing the matrices as lists of traced scalars
+keeps the code readable as matrix algebra, and entries that are the Python literal ``0``
+(structural zeros, e.g. in H = [[delta', 0], [0, dt I]]) are skipped at trace time, so
+the block structure costs nothing.
+
+Entries are jax scalars (or arrays that broadcast), Python floats, or the int ``0``.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+__all__ = ["ZERO", "mm", "T", "add", "sub", "scale", "eye", "inv2", "inv2_sym", "inv3_sym",
+           "to_lists", "to_array", "vec", "unvec", "quad_form", "symmetrize_upper"]
+
+ZERO = 0  # a structural zero: skipped by every operation below
+
+
+def _is_zero(a) -> bool:
+    return isinstance(a, int) and not isinstance(a, bool) and a == 0
+
+
+def _mul(a, b):
+    if _is_zero(a) or _is_zero(b):
+        return ZERO
+    if isinstance(a, float) and a == 1.0:
+        return b
+    if isinstance(b, float) and b == 1.0:
+        return a
+    return a * b
+
+
+def _add(a, b):
+    if _is_zero(a):
+        return b
+    if _is_zero(b):
+        return a
+    return a + b
+
+
+def _neg(a):
+    return ZERO if _is_zero(a) else -a
+
+
+def mm(A, B):
+    """Matrix product of nested lists, skipping structural zeros."""
+    n, m, p = len(A), len(B), len(B[0])
+    out = []
+    for i in range(n):
+        row = []
+        for j in range(p):
+            s = ZERO
+            for k in range(m):
+                s = _add(s, _mul(A[i][k], B[k][j]))
+            row.append(s)
+        out.append(row)
+    return out
+
+
+def T(A):
+    """Transpose."""
+    return [list(r) for r in zip(*A)]
+
+
+def add(A, B):
+    return [[_add(a, b) for a, b in zip(ra, rb)] for ra, rb in zip(A, B)]
+
+
+def sub(A, B):
+    return [[_add(a, _neg(b)) for a, b in zip(ra, rb)] for ra, rb in zip(A, B)]
+
+
+def scale(A, c):
+    return [[_mul(a, c) for a in r] for r in A]
+
+
+def eye(n):
+    return [[1.0 if i == j else ZERO for j in range(n)] for i in range(n)]
+
+
+def vec(v):
+    """Column vector (n x 1) from a list."""
+    return [[e] for e in v]
+
+
+def unvec(V):
+    """List from a column vector."""
+    return [r[0] for r in V]
+
+
+def quad_form(v, A):
+    """v' A v for a list v."""
+    return mm([list(v)], mm(A, vec(v)))[0][0]
+
+
+def inv2(S):
+    """Inverse of a general 2x2 by cofactors."""
+    a, b, c, d = S[0][0], S[0][1], S[1][0], S[1][1]
+    idet = 1.0 / (a * d - b * c)
+    return [[d * idet, -b * idet], [-c * idet, a * idet]]
+
+
+def inv2_sym(S):
+    """Inverse of a symmetric 2x2 by cofactors."""
+    a, b, d = S[0][0], S[0][1], S[1][1]
+    idet = 1.0 / (a * d - b * b)
+    return [[d * idet, -b * idet], [-b * idet, a * idet]]
+
+
+def inv3_sym(S):
+    """Inverse of a symmetric 3x3 by cofactors (entries above the diagonal are used)."""
+    a, b, c = S[0][0], S[0][1], S[0][2]
+    e, f, i = S[1][1], S[1][2], S[2][2]
+    c00 = e * i - f * f
+    c01 = c * f - b * i
+    c02 = b * f - c * e
+    c11 = a * i - c * c
+    c12 = b * c - a * f
+    c22 = a * e - b * b
+    idet = 1.0 / (a * c00 + b * c01 + c * c02)
+    return [[c00 * idet, c01 * idet, c02 * idet],
+            [c01 * idet, c11 * idet, c12 * idet],
+            [c02 * idet, c12 * idet, c22 * idet]]
+
+
+def symmetrize_upper(A):
+    """Copy the upper triangle onto the lower one: an exactly symmetric matrix."""
+    n = len(A)
+    return [[A[min(i, j)][max(i, j)] for j in range(n)] for i in range(n)]
+
+
+def to_lists(M):
+    """Nested lists of scalars from a (..., n, m) array (static slices)."""
+    return [[M[..., i, j] for j in range(M.shape[-1])] for i in range(M.shape[-2])]
+
+
+def to_array(A, like):
+    """Stack nested lists back into an array; structural zeros become zeros like ``like``."""
+    z = jnp.zeros_like(like)
+
+    def fill(e):
+        return z if _is_zero(e) else jnp.asarray(e, dtype=z.dtype) + z
+
+    return jnp.stack([jnp.stack([fill(e) for e in row], axis=-1) for row in A], axis=-2)
