@@ -17,7 +17,7 @@ import jax.numpy as jnp
 
 from .scenario import NoiseParams
 
-__all__ = ["uwb_raw_ranges", "ou_bias_path", "vio_displacement"]
+__all__ = ["uwb_raw_ranges", "ou_bias_path", "ou_bias_series", "vio_displacement", "vio_displacement_series"]
 
 
 def ou_bias_path(key, b0, n, dt_uwb, noise: NoiseParams):
@@ -62,3 +62,34 @@ def vio_displacement(key, p_prev, p_now, vel_bias, dt, noise: NoiseParams):
     """delta_i,k = p_i,k - p_i,k-1 + dt * bias_i + mu_i,k for positions of shape (..., 2)."""
     mu = noise.vio_sigma * jax.random.normal(key, p_now.shape, p_now.dtype)
     return p_now - p_prev + dt * vel_bias + mu
+
+
+def ou_bias_series(b0, eps, dt_uwb, noise: NoiseParams):
+    """The correlated range error at every raw sample, for eps of shape (T, R).
+
+    b_m = phi b_{m-1} + c_m with phi = exp(-dt_uwb / tau), c_m = sqrt(1 - phi^2) sigma_b eps_m
+    (stationary std sigma_b). Within a filter period k the samples are
+    b_{k,n} = phi^n b_{k,0} + sum_{m<=n} phi^(n-m) c_{k,m}: one (R, R) lower-triangular
+    product for all periods, then a scalar recursion over periods for b_{k,0} = b_{k-1,R}.
+    Returns (T, R).
+    """
+    R = eps.shape[-1]
+    phi = jnp.exp(-dt_uwb / noise.uwb_bias_tau)
+    c = jnp.sqrt(1.0 - phi * phi) * noise.uwb_bias_sigma * eps
+    n = jnp.arange(R)
+    expo = n[:, None] - n[None, :]
+    L = jnp.where(expo >= 0, phi ** jnp.maximum(expo, 0), 0.0)  # L[n, m] = phi^(n - m), m <= n
+    within = c @ L.T  # (T, R)
+    powers = phi ** (n + 1.0)  # phi^n for n = 1..R
+
+    def carry_over(b_prev, w_last):
+        b = powers[-1] * b_prev + w_last
+        return b, b_prev
+
+    _, b_start = jax.lax.scan(carry_over, b0, within[:, -1])
+    return powers[None, :] * b_start[:, None] + within
+
+
+def vio_displacement_series(p_all, vel_bias, mu, dt):
+    """delta_i,k = p_i,k - p_i,k-1 + dt bias_i + mu_i,k for a position series (T + 1, N, 2)."""
+    return p_all[1:] - p_all[:-1] + dt * vel_bias[None] + mu

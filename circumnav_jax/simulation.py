@@ -39,43 +39,59 @@ class PairTrajectory(NamedTuple):
 
 
 def simulate_circle_pair(key, scenario: Scenario, params: Params, dtype=None) -> PairTrajectory:
-    """Simulate one trial (unbatched; vmap over keys for Monte-Carlo)."""
+    """Simulate one trial (unbatched; vmap over keys for Monte-Carlo).
+
+    All random draws of the trial are made up front in a few vectorised calls (fast on
+    every backend), then the truth is integrated with its tracking controller, the raw
+    200 Hz ranges are formed, and Algorithm 1 runs over each filter period.
+    """
     dtype = dtype or jnp.asarray(params.traj.radius).dtype
     n, tr = params.noise, params.traj
-    dt = scenario.dt
-    R = scenario.uwb_ratio
-    dt_uwb = dt / R
+    dt, T, R = scenario.dt, scenario.n_steps, scenario.uwb_ratio
     phases = jnp.array([0.0, jnp.pi], dtype)
+    ka, kg, ko, km, kb, kvio, kvb, kb0 = jax.random.split(key, 8)
+    w = n.accel_sigma * jax.random.normal(ka, (T, 2, 2), dtype)
+    gauss = n.uwb_sigma * jax.random.normal(kg, (T, R), dtype)
+    is_out = jax.random.uniform(ko, (T, R), dtype) < n.uwb_outlier_prob
+    out_mag = jax.random.uniform(km, (T, R), dtype, n.uwb_outlier_low, n.uwb_outlier_high)
+    eps_b = jax.random.normal(kb, (T, R), dtype)
+    mu = n.vio_sigma * jax.random.normal(kvio, (T, 2, 2), dtype)
+    vel_bias = n.vio_bias * jax.random.normal(kvb, (2, 2), dtype)
+    b0 = n.uwb_bias_sigma * jax.random.normal(kb0, (), dtype)
 
-    k_init, k_steps = jax.random.split(key)
-    kb, kv = jax.random.split(k_init)
+    # truth: double integrators tracking their reference circles (eq:dynamic_uav)
     p0, v0, a0 = dynamics.circle_reference(jnp.zeros((), dtype), tr.radius, tr.period, phases)
-    x0 = jnp.concatenate([p0, v0], axis=-1)  # (2, 4)
+    x0 = jnp.concatenate([p0, v0], axis=-1)  # (2 agents, 4)
     u0 = dynamics.tracking_control(x0, p0, v0, a0, tr.kp, tr.kv)
-    vel_bias = n.vio_bias * jax.random.normal(kv, (2, 2), dtype)
-    b0 = n.uwb_bias_sigma * jax.random.normal(kb, (), dtype)
 
-    def step(carry, inp):
-        x, u, uwb_state, b = carry
-        k, kk = inp
-        ka, kb_, ku, kvio = jax.random.split(kk, 4)
-        w = n.accel_sigma * jax.random.normal(ka, (2, 2), dtype)
-        x_new = dynamics.double_integrator_step(x, u, w, dt)
-        p_prev = x[0, :2] - x[1, :2]
-        p_now = x_new[0, :2] - x_new[1, :2]
-        b, bias_path = sensors.ou_bias_path(kb_, b, R, dt_uwb, n)
-        raw = sensors.uwb_raw_ranges(ku, p_prev, p_now, bias_path, n)
-        uwb_state, d_k, uinfo = uwb_preprocessing.filter_period(uwb_state, raw, params.uwb, scenario.uwb_reset_after)
-        delta_i = sensors.vio_displacement(kvio, x[:, :2], x_new[:, :2], vel_bias, dt, n)
-        inputs = RelInputs(d=d_k, delta=delta_i[0] - delta_i[1], u_prev=u[0] - u[1])
-        t = k * dt
-        pr, vr, ar = dynamics.circle_reference(t, tr.radius, tr.period, phases)
+    def truth_step(carry, inp):
+        x, u = carry
+        k, wk = inp
+        x_new = dynamics.double_integrator_step(x, u, wk, dt)
+        pr, vr, ar = dynamics.circle_reference(k * dt, tr.radius, tr.period, phases)
         u_new = dynamics.tracking_control(x_new, pr, vr, ar, tr.kp, tr.kv)
-        out = (p_now, x_new[0, 2:] - x_new[1, 2:], inputs, jnp.sqrt(jnp.sum(p_now ** 2)), uinfo)
-        return (x_new, u_new, uwb_state, b), out
+        return (x_new, u_new), (x_new, u)
 
-    ks = jnp.arange(1, scenario.n_steps + 1, dtype=dtype)
-    keys = jax.random.split(k_steps, scenario.n_steps)
-    carry0 = (x0, u0, uwb_preprocessing.init(dtype), b0)
-    _, (p_ij, v_ij, inputs, d_true, uinfo) = jax.lax.scan(step, carry0, (ks, keys))
-    return PairTrajectory(p_ij, v_ij, inputs, d_true, uinfo)
+    ks = jnp.arange(1, T + 1, dtype=dtype)
+    _, (xs, us) = jax.lax.scan(truth_step, (x0, u0), (ks, w))
+    x_all = jnp.concatenate([x0[None], xs], axis=0)  # (T + 1, 2, 4)
+    p_rel = x_all[:, 0, :2] - x_all[:, 1, :2]
+
+    # raw UWB: linear motion within a period (exact for the discrete model)
+    frac = jnp.arange(1, R + 1, dtype=dtype) / R
+    p_s = p_rel[:-1, None, :] + frac[None, :, None] * (p_rel[1:] - p_rel[:-1])[:, None, :]
+    true_r = jnp.sqrt(jnp.sum(p_s * p_s, axis=-1))
+    bias = sensors.ou_bias_series(b0, eps_b, dt / R, n)
+    raw = true_r + gauss + bias + jnp.where(is_out, out_mag, 0.0)
+
+    def uwb_step(state, raw_k):
+        state, d_k, info = uwb_preprocessing.filter_period(state, raw_k, params.uwb, scenario.uwb_reset_after)
+        return state, (d_k, info)
+
+    _, (d, uinfo) = jax.lax.scan(uwb_step, uwb_preprocessing.init(dtype), raw)
+
+    # VIO displacements (eq:vio) and what agent 1 receives from agent 2
+    delta_i = sensors.vio_displacement_series(x_all[:, :, :2], vel_bias, mu, dt)  # (T, 2, 2)
+    inputs = RelInputs(d=d, delta=delta_i[:, 0] - delta_i[:, 1], u_prev=us[:, 0] - us[:, 1])
+    v_rel = xs[:, 0, 2:] - xs[:, 1, 2:]
+    return PairTrajectory(p_rel[1:], v_rel, inputs, true_r[:, -1], uinfo)

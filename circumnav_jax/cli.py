@@ -1,0 +1,168 @@
+"""The ``circumnav`` command.
+
+  circumnav study relative-localization --trials M --seed S --out DIR [--json]
+  circumnav reproduce [--quick] [--out DIR] [--json]
+  circumnav bench [--json] [--trials N] [--steps T]
+
+Entry-point set-up (never done on import of the library): float64 is enabled unless
+``--float32``; on CPU each core is exposed as a JAX host device so Monte-Carlo chunks are
+split over all cores (override with CIRCUMNAV_CPU_DEVICES=n, or set XLA_FLAGS yourself).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+STUDIES = ("relative-localization",)
+
+
+def _setup(float32: bool = False) -> None:
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" not in flags:
+        n = int(os.environ.get("CIRCUMNAV_CPU_DEVICES", os.cpu_count() or 1))
+        os.environ["XLA_FLAGS"] = (flags + f" --xla_force_host_platform_device_count={n}").strip()
+    import jax
+
+    jax.config.update("jax_enable_x64", not float32)
+
+
+def _print_json(obj) -> None:
+    json.dump(obj, sys.stdout, indent=2, default=float)
+    sys.stdout.write("\n")
+
+
+def _study(name: str, trials: int, seed: int, out: str | None, quick: bool = False,
+           chunk_size: int | None = None, float32: bool = False) -> dict:
+    import numpy as np
+
+    if name == "relative-localization":
+        from .scenario import default_params
+        from .studies import relative_localization as rl
+
+        hyp = min(200, trials) if not quick else min(50, trials)
+        cfg = rl.StudyConfig(trials=trials, seed=seed, hypothesis_trials=hyp,
+                             chunk_size=chunk_size or min(hyp, trials))
+        params = default_params(np.float32 if float32 else np.float64)
+        return rl.main_summary(rl.run(cfg, out_dir=out, params=params))
+    raise ValueError(f"unknown study {name!r}; available: {', '.join(STUDIES)}")
+
+
+def cmd_study(args) -> int:
+    _setup(args.float32)
+    s = _study(args.name, args.trials, args.seed, args.out, chunk_size=args.chunk_size, float32=args.float32)
+    if args.json:
+        _print_json(s)
+    else:
+        _print_human(args.name, s, args.out)
+    return 0
+
+
+def _print_human(name, s, out):
+    print(f"{name}: {s['trials']} trials in {s['seconds']:.1f} s")
+    if "rmse_steady" in s:
+        print(f"{'method':22s} {'RMSE':>8s} {'steady':>8s} {'radial':>8s} {'ANEES':>8s}")
+        for m in s["rmse"]:
+            print(f"{m:22s} {s['rmse'][m]:8.3f} {s['rmse_steady'][m]:8.3f} {s['radial_bias_steady'][m]:+8.3f} {s['anees'][m]:8.2f}")
+    if out:
+        print(f"report: {os.path.join(out, 'report.md')}")
+
+
+def cmd_reproduce(args) -> int:
+    _setup(args.float32)
+    t0 = time.perf_counter()
+    out = args.out
+    os.makedirs(out, exist_ok=True)
+    trials = 100 if args.quick else 1000
+    results = {}
+    for name in STUDIES:
+        sub = os.path.join(out, name)
+        results[name] = _study(name, trials, args.seed, sub, quick=args.quick, float32=args.float32)
+        if not args.json:
+            _print_human(name, results[name], sub)
+    summary = {"studies": results, "quick": bool(args.quick), "seconds": time.perf_counter() - t0}
+    with open(os.path.join(out, "results.json"), "w") as f:
+        json.dump(summary, f, indent=2, default=float)
+    with open(os.path.join(out, "report.md"), "w") as f:
+        f.write("# circumnav-jax: paper reproduction\n\n")
+        for name in STUDIES:
+            f.write(f"- [{name}]({name}/report.md): {results[name]['trials']} trials, "
+                    f"{results[name]['seconds']:.1f} s\n")
+    if args.json:
+        _print_json(summary)
+    else:
+        print(f"all studies: {summary['seconds']:.1f} s; index: {os.path.join(out, 'report.md')}")
+    return 0
+
+
+def cmd_bench(args) -> int:
+    _setup(args.float32)
+    import numpy as np
+
+    from . import bench
+
+    r = bench.run(trials=args.trials, steps=args.steps, repeats=args.repeats,
+                  dtype=np.float32 if args.float32 else np.float64)
+    if args.json:
+        _print_json(r)
+    else:
+        print(f"modified KF ({r['dtype']}, {r['trials']} trials x {r['steps']} steps, {len(r['devices'])} devices): "
+              f"{r['modified_kf_steps_per_s'] / 1e6:.2f} M filter-steps/s (median of {r['repeats']})")
+        print(f"numpy batched oracle: {r['numpy_oracle_steps_per_s'] / 1e6:.3f} M filter-steps/s")
+        print(f"ratio: {r['ratio_vs_numpy']:.1f}x")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="circumnav", description=__doc__.split("\n\n")[0])
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("study", help="run one study")
+    s.add_argument("name", choices=STUDIES)
+    s.add_argument("--trials", type=_positive_int, default=1000)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--out", default=None, help="directory for report.md, results.json and figures")
+    s.add_argument("--chunk-size", type=_positive_int, default=None)
+    s.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    s.add_argument("--float32", action="store_true", help="run in float32 (default float64)")
+    s.set_defaults(func=cmd_study)
+
+    r = sub.add_parser("reproduce", help="run every study and write the reproduction report")
+    r.add_argument("--quick", action="store_true", help="small trial counts (about a minute)")
+    r.add_argument("--out", default="results")
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--json", action="store_true")
+    r.add_argument("--float32", action="store_true")
+    r.set_defaults(func=cmd_reproduce)
+
+    b = sub.add_parser("bench", help="relative-filter throughput vs the numpy batched oracle")
+    b.add_argument("--trials", type=_positive_int, default=8192)
+    b.add_argument("--steps", type=_positive_int, default=900)
+    b.add_argument("--repeats", type=_positive_int, default=5)
+    b.add_argument("--json", action="store_true")
+    b.add_argument("--float32", action="store_true")
+    b.set_defaults(func=cmd_bench)
+    return p
+
+
+def _positive_int(v: str) -> int:
+    i = int(v)
+    if i < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {v}")
+    return i
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except ValueError as e:
+        print(f"circumnav: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,98 @@
+"""Monte-Carlo engine: M independent trials with vmap, chunked, sharded over devices.
+
+Trial t of a run always uses ``jax.random.fold_in(key, t)``, so its numbers do not
+depend on the chunk size, the number of devices or the order chunks run in. Methods that
+are compared run inside the same trial function on the same simulated measurements
+(common random numbers), so they can be compared with paired statistics.
+
+Chunks bound memory: one compiled function of fixed chunk size serves every chunk (the
+last chunk is padded with extra trial indices whose results are dropped). When several
+devices are visible (several accelerators, or CPU cores exposed as host devices by the
+CLI), each chunk is split over them with ``shard_map``.
+"""
+
+from __future__ import annotations
+
+import functools
+import sys
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = ["trial_keys", "run_trials", "default_chunk_size"]
+
+
+def trial_keys(key, start: int, n: int):
+    """Keys of trials start .. start + n - 1: fold_in(key, t)."""
+    idx = jnp.arange(start, start + n, dtype=jnp.uint32)
+    return jax.vmap(jax.random.fold_in, in_axes=(None, 0))(key, idx)
+
+
+def default_chunk_size(n_trials: int, n_devices: int | None = None, cap: int = 2048) -> int:
+    n_devices = n_devices or jax.device_count()
+    c = min(n_trials, cap)
+    return int(-(-c // n_devices) * n_devices)
+
+
+@functools.lru_cache(maxsize=32)
+def _compile(trial_fn: Callable, n_args: int, chunk: int, devices: tuple):
+    batched = jax.vmap(trial_fn, in_axes=(0,) + (None,) * n_args)
+    if len(devices) > 1 and chunk % len(devices) == 0:
+        from jax.sharding import Mesh, PartitionSpec as P
+
+        mesh = Mesh(np.array(devices), ("trials",))
+        batched = jax.shard_map(
+            batched, mesh=mesh, in_specs=(P("trials"),) + (P(),) * n_args, out_specs=P("trials"),
+            check_vma=False,
+        )
+    return jax.jit(batched)
+
+
+def run_trials(
+    trial_fn: Callable,
+    key,
+    n_trials: int,
+    *args: Any,
+    chunk_size: int | None = None,
+    devices=None,
+    progress: bool | None = None,
+    desc: str = "trials",
+):
+    """Run ``trial_fn(key_t, *args)`` for t = 0 .. n_trials - 1 and stack the results.
+
+    Args:
+      trial_fn: unbatched function of a PRNG key and array arguments, returning a pytree.
+      key: the run's key.
+      n_trials: M.
+      *args: pytrees shared by all trials (e.g. Params); they are traced, not baked in,
+        so changing their values does not recompile.
+      chunk_size: trials per compiled call (default: up to 2048, a multiple of the device count).
+      devices: devices to shard each chunk over (default: all visible devices).
+      progress: show a tqdm bar over chunks (default: only when stderr is a terminal).
+    Returns:
+      The pytree of trial_fn's outputs as numpy arrays with a leading axis of size n_trials.
+    """
+    if n_trials < 1:
+        raise ValueError(f"n_trials must be >= 1, got {n_trials}")
+    devices = list(devices) if devices is not None else jax.devices()
+    chunk = int(chunk_size or default_chunk_size(n_trials, len(devices)))
+    if chunk < 1:
+        raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
+    fn = _compile(trial_fn, len(args), chunk, tuple(devices))
+    starts = list(range(0, n_trials, chunk))
+    if progress is None:
+        progress = sys.stderr.isatty()
+    it = starts
+    if progress and len(starts) > 1:
+        from tqdm import tqdm
+
+        it = tqdm(starts, desc=desc, unit="chunk", file=sys.stderr)
+    outs = []
+    for s in it:
+        keys = trial_keys(key, s, chunk)
+        res = jax.device_get(fn(keys, *args))
+        n_keep = min(chunk, n_trials - s)
+        outs.append(jax.tree_util.tree_map(lambda a: np.asarray(a)[:n_keep], res))
+    return jax.tree_util.tree_map(lambda *a: np.concatenate(a, axis=0), *outs)

@@ -1,0 +1,261 @@
+"""Figures (PNG) and the Markdown report of the relative-localization study."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from .relative_localization import HYPOTHESES, LABELS, METHODS, PAPER_RMSE, SENSITIVITY
+
+COLORS = {"rls": "tab:orange", "kf": "tab:blue", "modified_kf": "tab:green", "bias_compensated_kf": "tab:red"}
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def write_figures(out_dir, res, example, scenario, anees_bounds, hyp) -> list[str]:
+    plt = _plt()
+    files = []
+    t = (np.arange(res["kf"]["err_t"].shape[1]) + 1) * scenario.record_every * scenario.dt
+
+    # Fig. 5(a): xy estimates vs truth (trial 0)
+    fig, ax = plt.subplots(figsize=(6, 6))
+    ax.plot(example["truth"][:, 0], example["truth"][:, 1], "k-", lw=2, label="ground truth")
+    for m in METHODS:
+        ax.plot(example[m][:, 0], example[m][:, 1], color=COLORS[m], lw=0.8, alpha=0.8, label=LABELS[m])
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title("Fig. 5(a) in simulation: relative position estimates $\\hat p_{12}$ (trial 0)")
+    ax.legend(loc="upper right", fontsize=8)
+    files.append(_save(fig, out_dir, "fig5a_xy_estimates.png"))
+
+    # Fig. 5(b): error vs time, mean and 5-95 % band over trials
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for m in METHODS:
+        e = res[m]["err_t"]
+        ax.plot(t, e.mean(0), color=COLORS[m], label=LABELS[m])
+        lo, hi = np.percentile(e, [5, 95], axis=0)
+        ax.fill_between(t, lo, hi, color=COLORS[m], alpha=0.15)
+    ax.axvline(scenario.burn_in_s, color="gray", ls="--", lw=1)
+    ax.text(scenario.burn_in_s, ax.get_ylim()[1] * 0.95, " burn-in", color="gray", va="top", fontsize=8)
+    ax.set_yscale("log")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("$e_{12,k} = \\|\\hat p_{12} - p_{12}\\|$ (m)")
+    ax.set_title(f"Fig. 5(b) in simulation: error vs time (mean, 5-95 % band over {e.shape[0]} trials)")
+    ax.legend(fontsize=8)
+    files.append(_save(fig, out_dir, "fig5b_error_vs_time.png"))
+
+    # radial error: the "inside the ground-truth circle" bias
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for m in METHODS:
+        r = res[m]["rad_t"]
+        mean = r.mean(0)
+        se = r.std(0, ddof=1) / np.sqrt(r.shape[0])
+        ax.plot(t, mean, color=COLORS[m], label=LABELS[m])
+        ax.fill_between(t, mean - 1.96 * se, mean + 1.96 * se, color=COLORS[m], alpha=0.25)
+    ax.axhline(0, color="k", lw=0.8)
+    ax.axvline(scenario.burn_in_s, color="gray", ls="--", lw=1)
+    ax.set_ylim(-1.5, 0.5)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("$\\|\\hat p_{12}\\| - \\|p_{12}\\|$ (m)")
+    ax.set_title("Radial bias vs time (mean and 95 % CI of the mean)")
+    ax.legend(fontsize=8)
+    files.append(_save(fig, out_dir, "radial_bias_vs_time.png"))
+
+    # ANEES vs time with chi-square bounds
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for m in METHODS:
+        ax.plot(t, res[m]["nees_t"].mean(0), color=COLORS[m], label=LABELS[m])
+    ax.axhspan(anees_bounds[0], anees_bounds[1], color="gray", alpha=0.3, label="95 % chi-square bounds")
+    ax.set_yscale("log")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("ANEES (position, 2 dof)")
+    ax.set_title("Consistency: ANEES over trials vs time")
+    ax.legend(fontsize=8)
+    files.append(_save(fig, out_dir, "anees_vs_time.png"))
+
+    # hypotheses: steady RMSE per method and noise model
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    groups = ["default"] + list(hyp)
+    width = 0.2
+    for i, m in enumerate(METHODS):
+        vals, err = [], [[], []]
+        for g in groups:
+            if g == "default":
+                from .. import metrics
+
+                v, lo, hi = metrics.rmse_ci(res[m]["mse_steady"])
+            else:
+                v = hyp[g]["rmse_steady"][m]
+                lo, hi = hyp[g]["rmse_steady_ci"][m]
+            vals.append(v)
+            err[0].append(v - lo)
+            err[1].append(hi - v)
+        ax.bar(np.arange(len(groups)) + (i - 1.5) * width, vals, width, yerr=err, color=COLORS[m], label=LABELS[m])
+    ax.set_xticks(np.arange(len(groups)))
+    ax.set_xticklabels(["default noise", "H1: correlated UWB", "H2: VIO bias"])
+    ax.set_ylabel("steady RMSE (m), 95 % CI")
+    ax.set_title("Ranking under the noise hypotheses")
+    ax.legend(fontsize=8)
+    files.append(_save(fig, out_dir, "hypotheses_rmse.png"))
+    return files
+
+
+def _save(fig, out_dir, name):
+    path = os.path.join(out_dir, name)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+    return name
+
+
+def _f(v, nd=3):
+    return f"{v:.{nd}f}"
+
+
+def write_report(out_dir, s, scenario) -> str:
+    d = s["methods_detail"]
+    lines = [
+        "# Relative localization between quadrotors (paper Table I, Fig. 5) in simulation",
+        "",
+        f"{s['trials']} Monte-Carlo trials, seed {s['seed']}, {s['dtype']}, {scenario.n_steps * scenario.dt:.0f} s "
+        f"at {1 / scenario.dt:.0f} Hz; steady = after {s['burn_in_s']:.0f} s (one revolution). "
+        f"All methods see the same noise draws; intervals are 95 % over trials. Wall time {s['seconds']:.1f} s.",
+        "",
+        "## Table I side by side",
+        "",
+        "| method | paper RMSE (real flights, 10 trials) | RMSE whole run | RMSE steady | radial bias steady (m) | ANEES steady |",
+        "|---|---|---|---|---|---|",
+    ]
+    for m in METHODS:
+        paper = _f(PAPER_RMSE[m], 2) if m in PAPER_RMSE else "-"
+        lines.append(
+            f"| {LABELS[m]} | {paper} | {_f(d[m]['rmse'])} [{_f(d[m]['rmse_ci'][0])}, {_f(d[m]['rmse_ci'][1])}] "
+            f"| {_f(d[m]['rmse_steady'])} [{_f(d[m]['rmse_steady_ci'][0])}, {_f(d[m]['rmse_steady_ci'][1])}] "
+            f"| {_f(d[m]['radial_bias_steady'])} [{_f(d[m]['radial_bias_steady_ci'][0])}, {_f(d[m]['radial_bias_steady_ci'][1])}] "
+            f"| {_f(d[m]['anees_steady'], 2)} |"
+        )
+    lo, hi = s["anees_bounds"]
+    lines += [
+        "",
+        f"ANEES bounds (two-sided 95 %, chi-square with 2 x {s['trials']} dof, per time step): [{lo:.3f}, {hi:.3f}]. "
+        "The steady ANEES is the time average of the per-step ANEES.",
+        "",
+        f"Measured ranking (steady RMSE, best first): {', '.join(LABELS[m] for m in s['ranking_steady'])}.",
+        "",
+        "## Paired comparisons (steady, per-trial RMSE)",
+        "",
+        "| difference | mean | 95 % CI | p |",
+        "|---|---|---|---|",
+    ]
+    for k, v in s["paired"].items():
+        lines.append(f"| {k} | {v['mean']:+.4f} | [{v['ci'][0]:+.4f}, {v['ci'][1]:+.4f}] | {v['p_value']:.2g} |")
+    lines += [
+        "",
+        f"The modified KF cuts the magnitude of the classical KF's steady radial bias by "
+        f"{100 * s['radial_bias_cut_modified_vs_kf']:.0f} % ({_f(d['kf']['radial_bias_steady'])} m -> "
+        f"{_f(d['modified_kf']['radial_bias_steady'])} m).",
+        "",
+        "Per-component steady bias (radial, tangential; mean [95 % CI], m):",
+        "",
+        "| method | radial | tangential |",
+        "|---|---|---|",
+    ]
+    for m in METHODS:
+        r, tg = d[m]["radial_component_bias_steady"], d[m]["tangential_component_bias_steady"]
+        lines.append(f"| {LABELS[m]} | {r[0]:+.3f} [{r[1]:+.3f}, {r[2]:+.3f}] | {tg[0]:+.3f} [{tg[1]:+.3f}, {tg[2]:+.3f}] |")
+    lines += [
+        "",
+        "## Sensitivity to Sigma_delta",
+        "",
+        "The paper's Sigma_delta = diag(0.002, 0.002) is ten times the relative displacement noise simulated here "
+        "(2 x 0.01^2 = 2e-4 per axis). The modified KF uses it only to inflate R; the bias-compensated KF subtracts it, "
+        "so it is run with the calibrated value. Both the other way round:",
+        "",
+        "| variant | RMSE steady | radial bias steady |",
+        "|---|---|---|",
+    ]
+    for k in SENSITIVITY:
+        v = s["sensitivity"][k]
+        lines.append(f"| {LABELS[k]} | {_f(v['rmse_steady'])} [{_f(v['rmse_steady_ci'][0])}, {_f(v['rmse_steady_ci'][1])}] | {_f(v['radial_bias_steady'])} |")
+    lines += ["", "## Why simulation and the paper's real flights differ: hypotheses tested", ""]
+    lines.append("| noise model | " + " | ".join(LABELS[m] for m in METHODS) + " | ranking | RLS - modified KF (paired) |")
+    lines.append("|---|" + "---|" * (len(METHODS) + 2))
+    row = [f"{_f(d[m]['rmse_steady'])}" for m in METHODS]
+    pr = s["paired"]["rls_minus_modified_kf_rmse_steady"]
+    lines.append(f"| default (DESIGN.md) | " + " | ".join(row) + f" | {' < '.join(s['ranking_steady'])} | "
+                 f"{pr['mean']:+.3f} [{pr['ci'][0]:+.3f}, {pr['ci'][1]:+.3f}] |")
+    for h, v in s["hypotheses"].items():
+        row = [f"{_f(v['rmse_steady'][m])}" for m in METHODS]
+        pr = v["rls_minus_modified_kf_rmse_steady"]
+        lines.append(f"| {v['description']} ({v['trials']} trials) | " + " | ".join(row)
+                     + f" | {' < '.join(v['ranking_steady'])} | {pr['mean']:+.3f} [{pr['ci'][0]:+.3f}, {pr['ci'][1]:+.3f}] |")
+    lines += ["", _discussion(s), "", "## Figures", ""]
+    for f in s.get("figures", []):
+        lines.append(f"![{f}]({f})")
+    lines += ["", "Reproduce: `circumnav study relative-localization --trials "
+              f"{s['trials']} --seed {s['seed']} --out DIR`.", ""]
+    path = os.path.join(out_dir, "report.md")
+    with open(path, "w") as f:
+        f.write("\n".join(lines))
+    return path
+
+
+def _discussion(s) -> str:
+    d = s["methods_detail"]
+    best = s["ranking_steady"][0]
+    h = s["hypotheses"]
+    text = [
+        "### Discussion",
+        "",
+        f"* Measured here, the best steady-state method is **{LABELS[best]}**"
+        + (" - unlike the paper's real flights, where RLS was worst (0.63 m)." if best == "rls" else "."),
+        f"* The classical KF's estimate lies inside the true circle (steady radial bias {d['kf']['radial_bias_steady']:+.3f} m), "
+        "as in Fig. 5(a): the measured delta in H is an errors-in-variables regressor and shrinks p_ij toward zero. "
+        f"The modified KF's inflated R halves the gain on y and reduces the shrinkage ({d['modified_kf']['radial_bias_steady']:+.3f} m); "
+        f"the bias-compensated KF removes it ({d['bias_compensated_kf']['radial_bias_steady']:+.3f} m).",
+        "* The paper's y = (d_k^2 - d_{k-1}^2 - ||delta||^2)/2 equals p_{k-1}' delta, not p_k' delta: the KF and modified KF "
+        "see the position one step late (|delta| ~ 0.08 m along the motion on this circle). In the tangential column this "
+        "is outweighed by a lead: an estimate shrunk inside the circle but propagated with the (well measured) relative "
+        "velocity turns faster than the truth, so the shrinking filters (and RLS, whose forgetting window averages the "
+        "inward bias over past, lagging directions) end up ahead. The bias-compensated KF uses the consistent index and "
+        "has neither error.",
+        "* Whole-run RMSE is dominated by convergence from xhat_0 = 0 at a true range of 4 m; the paper's numbers are "
+        "whole-flight RMSEs of real data and sit between our whole-run and steady values.",
+        "* Simulation vs real flights: the simulated errors are white (UWB) and unbiased (VIO); real T265 VIO drifts and "
+        "real UWB errors are correlated in time (multipath along the circle), range-dependent and NLOS-skewed beyond "
+        "Algorithm 1's gate; the real relative height, lever arms and clock offsets are absent here.",
+    ]
+    h1, h2 = h.get("h1_correlated_uwb"), h.get("h2_vio_bias")
+    if h1 and h2:
+        text.append(
+            f"* Hypothesis H1 ({h1['description']}): ranking {' < '.join(h1['ranking_steady'])}; "
+            f"H2 ({h2['description']}): ranking {' < '.join(h2['ranking_steady'])}. "
+            f"RLS - modified KF steady RMSE: {h1['rls_minus_modified_kf_rmse_steady']['mean']:+.3f} m under H1, "
+            f"{h2['rls_minus_modified_kf_rmse_steady']['mean']:+.3f} m under H2 (negative = RLS better). "
+            + _verdict(h1, h2)
+        )
+    return "\n".join(text)
+
+
+def _verdict(h1, h2) -> str:
+    out = []
+    for name, hv in (("H1", h1), ("H2", h2)):
+        ci = hv["rls_minus_modified_kf_rmse_steady"]["ci"]
+        if ci[0] > 0:
+            out.append(f"{name} reverses the RLS/modified-KF order (RLS worse, CI excludes zero), consistent with the paper")
+        elif ci[1] < 0:
+            out.append(f"{name} does not reverse it (RLS still better, CI excludes zero)")
+        else:
+            out.append(f"{name} makes the two indistinguishable at this trial count")
+    return "; ".join(out) + "."
