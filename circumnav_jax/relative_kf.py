@@ -200,7 +200,7 @@ def _make_step(dt: float, inflate: bool, compensate: bool):
         del_s = jnp.where(valid, delta, 0.0)
 
         x = [state.x[i] for i in range(4)]
-        P = sm.to_lists(state.P)
+        P = sm.symmetrize_upper(sm.to_lists(state.P))  # read the upper triangle only
         xb, Pm = predict(x, P, [u_s[0], u_s[1]], [q[i] for i in range(4)], dt)
 
         k = state.k + 1.0
@@ -229,10 +229,9 @@ def _make_step(dt: float, inflate: bool, compensate: bool):
             xs, Ps = _errors_in_variables_correction(xs, Ps, dl, [sig_d[0], sig_d[1]], r0)
         nis = sm.quad_form(innov, Si)
 
-        x_pred = jnp.stack(xb)
-        P_pred = sm.to_array(Pm, d_s)
-        x_new = jnp.where(valid, jnp.stack(xs), x_pred)
-        P_new = jnp.where(valid, sm.to_array(Ps, d_s), P_pred)
+        # select entry by entry (scalar selects fuse; a select on the stacked (4, 4) does not)
+        x_new = jnp.stack([jnp.where(valid, a, b) for a, b in zip(xs, xb)])
+        P_new = sm.to_array([[jnp.where(valid, a, b) for a, b in zip(ra, rb)] for ra, rb in zip(Ps, Pm)], d_s)
         status = jnp.where(
             ~finite_now, STATUS_NONFINITE_INPUT, jnp.where(have_prev, STATUS_OK, STATUS_NO_PREVIOUS_RANGE)
         ).astype(jnp.int32)

@@ -1,0 +1,56 @@
+"""The command line: `circumnav reproduce --quick` end to end, JSON keys, files, errors."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from circumnav_jax import cli
+
+METHODS = {"rls", "kf", "modified_kf", "bias_compensated_kf"}
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("results")
+    proc = subprocess.run(
+        [sys.executable, "-m", "circumnav_jax.cli", "reproduce", "--quick", "--out", str(out), "--json"],
+        capture_output=True, text=True, timeout=900,
+    )
+    assert proc.returncode == 0, proc.stderr
+    return out, json.loads(proc.stdout)
+
+
+def test_reproduce_writes_report_figures_and_json(quick_run):
+    out, summary = quick_run
+    rl = summary["studies"]["relative-localization"]
+    for key in ("rmse", "rmse_steady", "radial_bias", "radial_bias_steady", "anees"):
+        assert set(rl[key]) == METHODS, key
+        assert all(isinstance(v, float) and v == v for v in rl[key].values()), key
+    assert rl["trials"] == 100 and len(rl["anees_bounds"]) == 2 and rl["seconds"] > 0
+    lo, hi = rl["anees_bounds"]
+    assert 0 < lo < 2 < hi
+    d = out / "relative-localization"
+    for f in ("report.md", "results.json", "fig5a_xy_estimates.png", "fig5b_error_vs_time.png",
+              "radial_bias_vs_time.png", "anees_vs_time.png", "hypotheses_rmse.png"):
+        assert (d / f).stat().st_size > 0, f
+    report = (d / "report.md").read_text()
+    assert "0.63" in report and "0.43" in report and "0.22" in report  # the paper's Table I beside ours
+    assert (out / "report.md").exists() and json.loads((out / "results.json").read_text())["quick"] is True
+
+
+def test_quick_run_shows_the_kf_shrinkage(quick_run):
+    # 100 trials: the classical KF's steady radial bias CI lies below zero (inside the circle)
+    rl = json.loads((quick_run[0] / "relative-localization" / "results.json").read_text())
+    assert rl["radial_bias_steady_ci"]["kf"][1] < 0
+
+
+def test_bad_arguments_give_clear_errors(capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["study", "relative-localization", "--trials", "0"])
+    assert "positive integer" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        cli.main(["study", "no-such-study"])
+    assert "invalid choice" in capsys.readouterr().err
