@@ -35,7 +35,7 @@ def _median_time(fn, repeats):
     return float(np.median(ts)), ts
 
 
-def run(trials: int = 8192, steps: int = 900, numpy_trials: int | None = None, numpy_steps: int = 200,
+def run(trials: int = 8192, steps: int = 900, numpy_trials: int | None = None, numpy_steps: int = 100,
         repeats: int = 5, method: str = "modified_kf", dtype=np.float64, seed: int = 0) -> dict:
     """Time ``method`` over ``trials`` x ``steps`` in JAX and the NumPy oracle over
     ``numpy_trials`` x ``numpy_steps`` (default: same trials, fewer steps: the oracle's

@@ -124,7 +124,7 @@ def predict(x, P, u, q, dt):
 
 
 def joseph_update(xb, Pm, z, H, R):
-    """eq:correctKFM in Joseph form, symmetrised.
+    """eq:correctKFM in Joseph form, symmetrised (upper triangle computed, mirrored).
 
     K = P^- H' (H P^- H' + R)^-1, xhat = xbar + K (z - H xbar),
     P^+ = (I - K H) P^- (I - K H)' + K R K'.
@@ -136,14 +136,15 @@ def joseph_update(xb, Pm, z, H, R):
     K = sm.mm(PHt, Si)
     innov = [z[m] - sm.mm(H, sm.vec(xb))[m][0] for m in range(3)]
     xs = [xb[i] + sm.mm(K, sm.vec(innov))[i][0] for i in range(4)]
-    IKH = sm.sub(sm.eye(4), sm.mm(K, H))
-    M = sm.mm(IKH, Pm)
+    # (I - K H) P^- (I - K H)' + K R K' = M - (M H') K' + K R K' with M = (I - K H) P^- = P^- - K (P^- H')',
+    # the same Joseph form factored to reuse P^- H' (exact for any gain K, not only the optimal one)
+    M = sm.sub(Pm, sm.mm(K, sm.T(PHt)))
+    MHt = sm.mm(M, sm.T(H))
     KR = sm.mm(K, R)
     Ps = [[None] * 4 for _ in range(4)]
     for i in range(4):
         for j in range(i, 4):
-            v = sm.mm([M[i]], sm.vec(IKH[j]))[0][0]
-            v = v + sm.mm([KR[i]], sm.vec(K[j]))[0][0]
+            v = M[i][j] - sm.mm([MHt[i]], sm.vec(K[j]))[0][0] + sm.mm([KR[i]], sm.vec(K[j]))[0][0]
             Ps[i][j] = Ps[j][i] = v
     return xs, Ps, innov, S, Si
 
@@ -161,8 +162,12 @@ def _errors_in_variables_correction(xs, Ps, delta, sig_d, r0):
     SP = [[sig_d[0] * Ppp[0][0], sig_d[0] * Ppp[0][1]], [sig_d[1] * Ppp[1][0], sig_d[1] * Ppp[1][1]]]
     tr = SP[0][0] + SP[1][1]
     det = SP[0][0] * SP[1][1] - SP[0][1] * SP[1][0]
-    lam = 0.5 * (tr + jnp.sqrt(jnp.maximum(tr * tr - 4.0 * det, 0.0)))
-    gamma = jnp.minimum(1.0, r0 / (2.0 * jnp.maximum(lam, 1e-300)))
+    # double-where so neither sqrt'(0) (isotropic Sigma P_pp, Sigma = 0) nor r0 / 0 reaches a gradient
+    disc = tr * tr - 4.0 * det
+    pos = disc > 0
+    lam = 0.5 * (tr + jnp.where(pos, jnp.sqrt(jnp.where(pos, disc, 1.0)), 0.0))
+    damp = 2.0 * lam > r0
+    gamma = jnp.where(damp, r0 / (2.0 * jnp.where(damp, lam, 1.0)), 1.0)
     s = [gamma * sig_d[0], gamma * sig_d[1]]
     Aw = [[r0 - s[0] * Ppp[0][0], -s[0] * Ppp[0][1]], [-s[1] * Ppp[1][0], r0 - s[1] * Ppp[1][1]]]
     Ai = sm.inv2(Aw)
