@@ -54,3 +54,23 @@ def test_different_trials_differ_and_methods_share_draws(reference):
 def test_bad_trial_count():
     with pytest.raises(ValueError, match="n_trials"):
         run_trials(_trial, jax.random.PRNGKey(0), 0, default_params())
+
+
+@pytest.mark.parametrize("name", ["rls", "kf", "modified_kf", "bias_compensated_kf"])
+def test_run_filter_batch_equals_vmapped_run_filter(name):
+    """The time-major, structure-of-arrays runner (bench, replays) computes the same numbers
+    as vmap(run_filter) (separately compiled programs: last-bit rounding only, 1e-12)."""
+    from circumnav_jax.relative_filters import run_filter_batch
+
+    params = default_params()
+    keys = jax.vmap(lambda t: jax.random.fold_in(jax.random.PRNGKey(8), t))(np.arange(3))
+    inputs = jax.vmap(lambda k: simulate_circle_pair(k, SC, params).inputs)(keys)
+    inputs = inputs._replace(d=inputs.d.at[1, 20].set(np.nan))  # a lost range mid-run
+    filt = make_filter(name, SC.dt)
+    a, (sa, ia) = jax.jit(jax.vmap(lambda i: run_filter(filt, params.filt, i)))(inputs)
+    tm = jax.tree_util.tree_map(lambda v: np.swapaxes(v, 0, 1), inputs)
+    b, (sb, ib) = jax.jit(lambda i: run_filter_batch(filt, params.filt, i))(tm)
+    np.testing.assert_allclose(b.x, a.x, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(np.swapaxes(sb.P, 0, 1), sa.P, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(ib.nis.T, ia.nis, rtol=1e-12, atol=1e-12)
+    assert np.array_equal(ib.status.T, ia.status)
