@@ -13,7 +13,6 @@ CLI), each chunk is split over them with ``shard_map``.
 
 from __future__ import annotations
 
-import functools
 import sys
 from typing import Any, Callable
 
@@ -21,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["trial_keys", "run_trials", "default_chunk_size"]
+__all__ = ["trial_keys", "run_trials", "compile_trials", "default_chunk_size"]
 
 
 def trial_keys(key, start: int, n: int):
@@ -36,8 +35,13 @@ def default_chunk_size(n_trials: int, n_devices: int | None = None, cap: int = 2
     return int(-(-c // n_devices) * n_devices)
 
 
-@functools.lru_cache(maxsize=32)
-def _compile(trial_fn: Callable, n_args: int, chunk: int, devices: tuple):
+def compile_trials(trial_fn: Callable, n_args: int, chunk: int, devices=None) -> Callable:
+    """jit(vmap(trial_fn)) over a chunk of keys, split over ``devices`` when there are several.
+
+    Pass the result to :func:`run_trials` as ``compiled=`` to reuse one compilation across
+    runs that differ only in their array arguments (e.g. the study's noise hypotheses).
+    """
+    devices = list(devices) if devices is not None else jax.devices()
     batched = jax.vmap(trial_fn, in_axes=(0,) + (None,) * n_args)
     if len(devices) > 1 and chunk % len(devices) == 0:
         from jax.sharding import Mesh, PartitionSpec as P
@@ -47,7 +51,9 @@ def _compile(trial_fn: Callable, n_args: int, chunk: int, devices: tuple):
             batched, mesh=mesh, in_specs=(P("trials"),) + (P(),) * n_args, out_specs=P("trials"),
             check_vma=False,
         )
-    return jax.jit(batched)
+    fn = jax.jit(batched)
+    fn.chunk = chunk
+    return fn
 
 
 def run_trials(
@@ -59,6 +65,7 @@ def run_trials(
     devices=None,
     progress: bool | None = None,
     desc: str = "trials",
+    compiled: Callable | None = None,
 ):
     """Run ``trial_fn(key_t, *args)`` for t = 0 .. n_trials - 1 and stack the results.
 
@@ -71,16 +78,20 @@ def run_trials(
       chunk_size: trials per compiled call (default: up to 2048, a multiple of the device count).
       devices: devices to shard each chunk over (default: all visible devices).
       progress: show a tqdm bar over chunks (default: only when stderr is a terminal).
+      compiled: the result of :func:`compile_trials` for this trial_fn (its chunk size wins).
     Returns:
       The pytree of trial_fn's outputs as numpy arrays with a leading axis of size n_trials.
     """
     if n_trials < 1:
         raise ValueError(f"n_trials must be >= 1, got {n_trials}")
-    devices = list(devices) if devices is not None else jax.devices()
-    chunk = int(chunk_size or default_chunk_size(n_trials, len(devices)))
-    if chunk < 1:
-        raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
-    fn = _compile(trial_fn, len(args), chunk, tuple(devices))
+    if compiled is not None:
+        fn, chunk = compiled, compiled.chunk
+    else:
+        devices = list(devices) if devices is not None else jax.devices()
+        chunk = int(chunk_size or default_chunk_size(n_trials, len(devices)))
+        if chunk < 1:
+            raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
+        fn = compile_trials(trial_fn, len(args), chunk, devices)
     starts = list(range(0, n_trials, chunk))
     if progress is None:
         progress = sys.stderr.isatty()

@@ -17,51 +17,24 @@ import jax.numpy as jnp
 
 from .scenario import NoiseParams
 
-__all__ = ["uwb_raw_ranges", "ou_bias_path", "ou_bias_series", "vio_displacement", "vio_displacement_series"]
+__all__ = ["uwb_raw_series", "ou_bias_series", "vio_displacement_series"]
 
 
-def ou_bias_path(key, b0, n, dt_uwb, noise: NoiseParams):
-    """n samples of the correlated range error b_{m+1} = phi b_m + sqrt(1 - phi^2) sigma_b eps.
-
-    Returns (b_last, path (n,)). With uwb_bias_sigma = 0 the path is zero.
-    """
-    phi = jnp.exp(-dt_uwb / noise.uwb_bias_tau)
-    eps = jax.random.normal(key, (n,), dtype=b0.dtype)
-    scale = jnp.sqrt(1.0 - phi * phi) * noise.uwb_bias_sigma
-
-    def body(b, e):
-        b = phi * b + scale * e
-        return b, b
-
-    return jax.lax.scan(body, b0, eps, unroll=True)
-
-
-def uwb_raw_ranges(key, p_prev, p_now, bias_path, noise: NoiseParams):
-    """Raw ranges over one filter period: samples n = 1..R at t_{k-1} + n dt / R.
+def uwb_raw_series(p_rel, gauss, outlier, bias):
+    """Raw ranges for every filter period: samples n = 1..R at t_{k-1} + n dt / R.
 
     Args:
-      key: PRNG key for this link and period.
-      p_prev, p_now: relative position p_ij at t_{k-1} and t_k (2,).
-      bias_path: correlated error at the R sample times (R,).
+      p_rel: true relative position p_ij at t_0..t_T, shape (T + 1, 2).
+      gauss, outlier, bias: additive errors of shape (T, R): Gaussian noise, the positive
+        NLOS-like outlier (0 where none) and the correlated error.
     Returns:
-      (R,) raw ranges; the last sample is at t_k.
+      (raw (T, R), true range at the sample times (T, R)); sample R of period k is at t_k.
     """
-    R = bias_path.shape[0]
-    dtype = p_now.dtype
-    frac = jnp.arange(1, R + 1, dtype=dtype) / R
-    p = p_prev[None, :] + frac[:, None] * (p_now - p_prev)[None, :]
+    R = gauss.shape[-1]
+    frac = jnp.arange(1, R + 1, dtype=p_rel.dtype) / R
+    p = p_rel[:-1, None, :] + frac[None, :, None] * (p_rel[1:] - p_rel[:-1])[:, None, :]
     true = jnp.sqrt(jnp.sum(p * p, axis=-1))
-    k1, k2, k3 = jax.random.split(key, 3)
-    gauss = noise.uwb_sigma * jax.random.normal(k1, (R,), dtype)
-    is_out = jax.random.uniform(k2, (R,), dtype) < noise.uwb_outlier_prob
-    out = jax.random.uniform(k3, (R,), dtype, noise.uwb_outlier_low, noise.uwb_outlier_high)
-    return true + gauss + bias_path + jnp.where(is_out, out, 0.0)
-
-
-def vio_displacement(key, p_prev, p_now, vel_bias, dt, noise: NoiseParams):
-    """delta_i,k = p_i,k - p_i,k-1 + dt * bias_i + mu_i,k for positions of shape (..., 2)."""
-    mu = noise.vio_sigma * jax.random.normal(key, p_now.shape, p_now.dtype)
-    return p_now - p_prev + dt * vel_bias + mu
+    return true + gauss + outlier + bias, true
 
 
 def ou_bias_series(b0, eps, dt_uwb, noise: NoiseParams):

@@ -78,11 +78,8 @@ def simulate_circle_pair(key, scenario: Scenario, params: Params, dtype=None) ->
     p_rel = x_all[:, 0, :2] - x_all[:, 1, :2]
 
     # raw UWB: linear motion within a period (exact for the discrete model)
-    frac = jnp.arange(1, R + 1, dtype=dtype) / R
-    p_s = p_rel[:-1, None, :] + frac[None, :, None] * (p_rel[1:] - p_rel[:-1])[:, None, :]
-    true_r = jnp.sqrt(jnp.sum(p_s * p_s, axis=-1))
     bias = sensors.ou_bias_series(b0, eps_b, dt / R, n)
-    raw = true_r + gauss + bias + jnp.where(is_out, out_mag, 0.0)
+    raw, true_r = sensors.uwb_raw_series(p_rel, gauss, jnp.where(is_out, out_mag, 0.0), bias)
 
     def uwb_step(state, raw_k):
         state, d_k, info = uwb_preprocessing.filter_period(state, raw_k, params.uwb, scenario.uwb_reset_after)

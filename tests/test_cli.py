@@ -1,7 +1,6 @@
 """The command line: `circumnav reproduce --quick` end to end, JSON keys, files, errors."""
 
 import json
-import os
 import subprocess
 import sys
 

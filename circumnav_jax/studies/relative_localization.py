@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import metrics
-from ..montecarlo import run_trials
+from ..montecarlo import compile_trials, default_chunk_size, run_trials
 from ..relative_filters import make_filter, run_filter
 from ..scenario import Params, Scenario, default_params, validate
 from ..simulation import simulate_circle_pair
@@ -155,7 +155,10 @@ def run(config: StudyConfig = StudyConfig(), out_dir: str | None = None, scenari
     def trial_fn(k, p):  # one function object: every run below reuses its compilation
         return trial(k, p, scenario)
 
-    res = run_trials(trial_fn, key, config.trials, params, chunk_size=config.chunk_size, desc="relative-localization")
+    nh = min(config.hypothesis_trials, config.trials)
+    chunk = config.chunk_size or default_chunk_size(nh)
+    compiled = compile_trials(trial_fn, 1, chunk)
+    res = run_trials(trial_fn, key, config.trials, params, compiled=compiled, desc="relative-localization")
     summ = _summaries(res, scenario, config.trials)
     anees_bounds = metrics.chi2_mean_bounds(2, config.trials)
     paired = {
@@ -174,14 +177,10 @@ def run(config: StudyConfig = StudyConfig(), out_dir: str | None = None, scenari
 
     # hypotheses: same scenario, same compiled function (only array parameters change)
     hyp = {}
-    nh = min(config.hypothesis_trials, config.trials)
-    hyp_res = {}
     for hname, changes in HYPOTHESES.items():
         hp = params._replace(noise=params.noise._replace(
             **{k: np.asarray(v, np.asarray(params.noise.vio_sigma).dtype) for k, v in changes.items()}))
-        r = run_trials(trial_fn, jax.random.fold_in(key, 10_000 + len(hyp)), nh, hp,
-                       chunk_size=config.chunk_size, desc=hname)
-        hyp_res[hname] = r
+        r = run_trials(trial_fn, jax.random.fold_in(key, 10_000 + len(hyp)), nh, hp, compiled=compiled, desc=hname)
         hs = _summaries(r, scenario, nh)
         ranking = sorted(METHODS, key=lambda m: hs[m]["rmse_steady"])
         hyp[hname] = {

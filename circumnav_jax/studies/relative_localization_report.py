@@ -6,7 +6,7 @@ import os
 
 import numpy as np
 
-from .relative_localization import HYPOTHESES, LABELS, METHODS, PAPER_RMSE, SENSITIVITY
+from .relative_localization import LABELS, METHODS, PAPER_RMSE, SENSITIVITY
 
 COLORS = {"rls": "tab:orange", "kf": "tab:blue", "modified_kf": "tab:green", "bias_compensated_kf": "tab:red"}
 
@@ -193,7 +193,7 @@ def write_report(out_dir, s, scenario) -> str:
     lines.append("|---|" + "---|" * (len(METHODS) + 2))
     row = [f"{_f(d[m]['rmse_steady'])}" for m in METHODS]
     pr = s["paired"]["rls_minus_modified_kf_rmse_steady"]
-    lines.append(f"| default (DESIGN.md) | " + " | ".join(row) + f" | {' < '.join(s['ranking_steady'])} | "
+    lines.append("| default (DESIGN.md) | " + " | ".join(row) + f" | {' < '.join(s['ranking_steady'])} | "
                  f"{pr['mean']:+.3f} [{pr['ci'][0]:+.3f}, {pr['ci'][1]:+.3f}] |")
     for h, v in s["hypotheses"].items():
         row = [f"{_f(v['rmse_steady'][m])}" for m in METHODS]
