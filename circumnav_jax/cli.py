@@ -36,7 +36,7 @@ def _print_json(obj) -> None:
 
 
 def _study(name: str, trials: int, seed: int, out: str | None, quick: bool = False,
-           chunk_size: int | None = None, float32: bool = False) -> dict:
+           chunk_size: int | None = None, float32: bool = False, quiet: bool = False) -> dict:
     import numpy as np
 
     if name == "relative-localization":
@@ -45,7 +45,7 @@ def _study(name: str, trials: int, seed: int, out: str | None, quick: bool = Fal
 
         hyp = min(200, trials) if not quick else min(50, trials)
         cfg = rl.StudyConfig(trials=trials, seed=seed, hypothesis_trials=hyp,
-                             chunk_size=chunk_size or min(hyp, trials))
+                             chunk_size=chunk_size or min(hyp, trials), progress=False if quiet else None)
         params = default_params(np.float32 if float32 else np.float64)
         return rl.main_summary(rl.run(cfg, out_dir=out, params=params))
     raise ValueError(f"unknown study {name!r}; available: {', '.join(STUDIES)}")
@@ -53,7 +53,8 @@ def _study(name: str, trials: int, seed: int, out: str | None, quick: bool = Fal
 
 def cmd_study(args) -> int:
     _setup(args.float32)
-    s = _study(args.name, args.trials, args.seed, args.out, chunk_size=args.chunk_size, float32=args.float32)
+    s = _study(args.name, args.trials, args.seed, args.out, chunk_size=args.chunk_size, float32=args.float32,
+               quiet=args.json)
     if args.json:
         _print_json(s)
     else:
@@ -80,7 +81,7 @@ def cmd_reproduce(args) -> int:
     results = {}
     for name in STUDIES:
         sub = os.path.join(out, name)
-        results[name] = _study(name, trials, args.seed, sub, quick=args.quick, float32=args.float32)
+        results[name] = _study(name, trials, args.seed, sub, quick=args.quick, float32=args.float32, quiet=args.json)
         if not args.json:
             _print_human(name, results[name], sub)
     summary = {"studies": results, "quick": bool(args.quick), "seconds": time.perf_counter() - t0}

@@ -51,11 +51,15 @@ PAPER_RMSE = {"rls": 0.63, "kf": 0.43, "modified_kf": 0.22}
 HYPOTHESES = {
     "h1_correlated_uwb": dict(uwb_bias_sigma=0.10, uwb_bias_tau=2.0),
     "h2_vio_bias": dict(vio_bias=0.02),
+    "h3_vio_bias_strong": dict(vio_bias=0.05),
 }
 HYPOTHESIS_TEXT = {
     "h1_correlated_uwb": "time-correlated UWB error (Ornstein-Uhlenbeck, sigma 0.10 m, tau 2 s, per link)",
     "h2_vio_bias": "VIO velocity bias (N(0, 0.02 m/s) per axis, per quadrotor and trial)",
+    "h3_vio_bias_strong": "stronger VIO velocity bias (N(0, 0.05 m/s) per axis, per quadrotor and trial)",
 }
+HYPOTHESIS_SHORT = {"h1_correlated_uwb": "H1: correlated UWB", "h2_vio_bias": "H2: VIO bias 0.02 m/s",
+                    "h3_vio_bias_strong": "H3: VIO bias 0.05 m/s"}
 
 
 class StudyConfig(NamedTuple):
@@ -63,6 +67,7 @@ class StudyConfig(NamedTuple):
     seed: int = 0
     hypothesis_trials: int = 200
     chunk_size: int | None = None
+    progress: bool | None = None  # tqdm over chunks; default: only when stderr is a terminal
 
 
 def _all_methods():
@@ -158,7 +163,8 @@ def run(config: StudyConfig = StudyConfig(), out_dir: str | None = None, scenari
     nh = min(config.hypothesis_trials, config.trials)
     chunk = config.chunk_size or default_chunk_size(nh)
     compiled = compile_trials(trial_fn, 1, chunk)
-    res = run_trials(trial_fn, key, config.trials, params, compiled=compiled, desc="relative-localization")
+    res = run_trials(trial_fn, key, config.trials, params, compiled=compiled, desc="relative-localization",
+                     progress=config.progress)
     summ = _summaries(res, scenario, config.trials)
     anees_bounds = metrics.chi2_mean_bounds(2, config.trials)
     paired = {
@@ -180,7 +186,8 @@ def run(config: StudyConfig = StudyConfig(), out_dir: str | None = None, scenari
     for hname, changes in HYPOTHESES.items():
         hp = params._replace(noise=params.noise._replace(
             **{k: np.asarray(v, np.asarray(params.noise.vio_sigma).dtype) for k, v in changes.items()}))
-        r = run_trials(trial_fn, jax.random.fold_in(key, 10_000 + len(hyp)), nh, hp, compiled=compiled, desc=hname)
+        r = run_trials(trial_fn, jax.random.fold_in(key, 10_000 + len(hyp)), nh, hp, compiled=compiled, desc=hname,
+                       progress=config.progress)
         hs = _summaries(r, scenario, nh)
         ranking = sorted(METHODS, key=lambda m: hs[m]["rmse_steady"])
         hyp[hname] = {

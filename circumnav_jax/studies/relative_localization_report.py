@@ -6,7 +6,8 @@ import os
 
 import numpy as np
 
-from .relative_localization import LABELS, METHODS, PAPER_RMSE, SENSITIVITY
+from .. import metrics
+from .relative_localization import HYPOTHESIS_SHORT, LABELS, METHODS, PAPER_RMSE, SENSITIVITY
 
 COLORS = {"rls": "tab:orange", "kf": "tab:blue", "modified_kf": "tab:green", "bias_compensated_kf": "tab:red"}
 
@@ -90,8 +91,6 @@ def write_figures(out_dir, res, example, scenario, anees_bounds, hyp) -> list[st
         vals, err = [], [[], []]
         for g in groups:
             if g == "default":
-                from .. import metrics
-
                 v, lo, hi = metrics.rmse_ci(res[m]["mse_steady"])
             else:
                 v = hyp[g]["rmse_steady"][m]
@@ -101,7 +100,7 @@ def write_figures(out_dir, res, example, scenario, anees_bounds, hyp) -> list[st
             err[1].append(hi - v)
         ax.bar(np.arange(len(groups)) + (i - 1.5) * width, vals, width, yerr=err, color=COLORS[m], label=LABELS[m])
     ax.set_xticks(np.arange(len(groups)))
-    ax.set_xticklabels(["default noise", "H1: correlated UWB", "H2: VIO bias"])
+    ax.set_xticklabels(["default noise"] + [HYPOTHESIS_SHORT.get(g, g) for g in groups[1:]], fontsize=8)
     ax.set_ylabel("steady RMSE (m), 95 % CI")
     ax.set_title("Ranking under the noise hypotheses")
     ax.legend(fontsize=8)
@@ -222,7 +221,7 @@ def _discussion(s) -> str:
         + (" - unlike the paper's real flights, where RLS was worst (0.63 m)." if best == "rls" else "."),
         f"* The classical KF's estimate lies inside the true circle (steady radial bias {d['kf']['radial_bias_steady']:+.3f} m), "
         "as in Fig. 5(a): the measured delta in H is an errors-in-variables regressor and shrinks p_ij toward zero. "
-        f"The modified KF's inflated R halves the gain on y and reduces the shrinkage ({d['modified_kf']['radial_bias_steady']:+.3f} m); "
+        f"The modified KF's inflated R lowers the gain on y and with it the shrinkage ({d['modified_kf']['radial_bias_steady']:+.3f} m); "
         f"the bias-compensated KF removes it ({d['bias_compensated_kf']['radial_bias_steady']:+.3f} m).",
         "* The paper's y = (d_k^2 - d_{k-1}^2 - ||delta||^2)/2 equals p_{k-1}' delta, not p_k' delta: the KF and modified KF "
         "see the position one step late (|delta| ~ 0.08 m along the motion on this circle). In the tangential column this "
@@ -230,32 +229,26 @@ def _discussion(s) -> str:
         "velocity turns faster than the truth, so the shrinking filters (and RLS, whose forgetting window averages the "
         "inward bias over past, lagging directions) end up ahead. The bias-compensated KF uses the consistent index and "
         "has neither error.",
-        "* Whole-run RMSE is dominated by convergence from xhat_0 = 0 at a true range of 4 m; the paper's numbers are "
-        "whole-flight RMSEs of real data and sit between our whole-run and steady values.",
+        "* Whole-run RMSE is dominated by convergence from xhat_0 = 0 at a true range of 4 m (the paper does not say "
+        "whether its RMSEs include convergence). Paper vs ours (whole run / steady): "
+        + "; ".join(f"{LABELS[m]} {PAPER_RMSE[m]:.2f} vs {d[m]['rmse']:.2f} / {d[m]['rmse_steady']:.2f}" for m in PAPER_RMSE)
+        + ".",
         "* Simulation vs real flights: the simulated errors are white (UWB) and unbiased (VIO); real T265 VIO drifts and "
         "real UWB errors are correlated in time (multipath along the circle), range-dependent and NLOS-skewed beyond "
         "Algorithm 1's gate; the real relative height, lever arms and clock offsets are absent here.",
     ]
-    h1, h2 = h.get("h1_correlated_uwb"), h.get("h2_vio_bias")
-    if h1 and h2:
+    for name, hv in h.items():
+        pr = hv["rls_minus_modified_kf_rmse_steady"]
         text.append(
-            f"* Hypothesis H1 ({h1['description']}): ranking {' < '.join(h1['ranking_steady'])}; "
-            f"H2 ({h2['description']}): ranking {' < '.join(h2['ranking_steady'])}. "
-            f"RLS - modified KF steady RMSE: {h1['rls_minus_modified_kf_rmse_steady']['mean']:+.3f} m under H1, "
-            f"{h2['rls_minus_modified_kf_rmse_steady']['mean']:+.3f} m under H2 (negative = RLS better). "
-            + _verdict(h1, h2)
-        )
+            f"* {HYPOTHESIS_SHORT.get(name, name)} ({hv['description']}, {hv['trials']} trials): ranking "
+            f"{' < '.join(hv['ranking_steady'])}; RLS - modified KF steady RMSE {pr['mean']:+.3f} m "
+            f"[{pr['ci'][0]:+.3f}, {pr['ci'][1]:+.3f}] (negative = RLS better): " + _verdict(pr["ci"]) + ".")
     return "\n".join(text)
 
 
-def _verdict(h1, h2) -> str:
-    out = []
-    for name, hv in (("H1", h1), ("H2", h2)):
-        ci = hv["rls_minus_modified_kf_rmse_steady"]["ci"]
-        if ci[0] > 0:
-            out.append(f"{name} reverses the RLS/modified-KF order (RLS worse, CI excludes zero), consistent with the paper")
-        elif ci[1] < 0:
-            out.append(f"{name} does not reverse it (RLS still better, CI excludes zero)")
-        else:
-            out.append(f"{name} makes the two indistinguishable at this trial count")
-    return "; ".join(out) + "."
+def _verdict(ci) -> str:
+    if ci[0] > 0:
+        return "reverses the order (RLS worse, CI excludes zero), as in the paper's flights"
+    if ci[1] < 0:
+        return "does not reverse it (RLS still better, CI excludes zero)"
+    return "the two are indistinguishable at this trial count"
