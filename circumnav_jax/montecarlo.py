@@ -14,13 +14,20 @@ CLI), each chunk is split over them with ``shard_map``.
 from __future__ import annotations
 
 import sys
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["trial_keys", "run_trials", "compile_trials", "default_chunk_size"]
+__all__ = ["trial_keys", "run_trials", "compile_trials", "CompiledTrials", "default_chunk_size"]
+
+
+class CompiledTrials(NamedTuple):
+    """A compiled chunk function and the chunk size it was compiled for."""
+
+    fn: Callable
+    chunk: int
 
 
 def trial_keys(key, start: int, n: int):
@@ -35,7 +42,7 @@ def default_chunk_size(n_trials: int, n_devices: int | None = None, cap: int = 2
     return int(-(-c // n_devices) * n_devices)
 
 
-def compile_trials(trial_fn: Callable, n_args: int, chunk: int, devices=None) -> Callable:
+def compile_trials(trial_fn: Callable, n_args: int, chunk: int, devices=None) -> CompiledTrials:
     """jit(vmap(trial_fn)) over a chunk of keys, split over ``devices`` when there are several.
 
     Pass the result to :func:`run_trials` as ``compiled=`` to reuse one compilation across
@@ -51,9 +58,7 @@ def compile_trials(trial_fn: Callable, n_args: int, chunk: int, devices=None) ->
             batched, mesh=mesh, in_specs=(P("trials"),) + (P(),) * n_args, out_specs=P("trials"),
             check_vma=False,
         )
-    fn = jax.jit(batched)
-    fn.chunk = chunk
-    return fn
+    return CompiledTrials(jax.jit(batched), chunk)
 
 
 def run_trials(
@@ -65,7 +70,7 @@ def run_trials(
     devices=None,
     progress: bool | None = None,
     desc: str = "trials",
-    compiled: Callable | None = None,
+    compiled: CompiledTrials | None = None,
 ):
     """Run ``trial_fn(key_t, *args)`` for t = 0 .. n_trials - 1 and stack the results.
 
@@ -85,13 +90,13 @@ def run_trials(
     if n_trials < 1:
         raise ValueError(f"n_trials must be >= 1, got {n_trials}")
     if compiled is not None:
-        fn, chunk = compiled, compiled.chunk
+        fn, chunk = compiled.fn, compiled.chunk
     else:
         devices = list(devices) if devices is not None else jax.devices()
         chunk = int(chunk_size or default_chunk_size(n_trials, len(devices)))
         if chunk < 1:
             raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
-        fn = compile_trials(trial_fn, len(args), chunk, devices)
+        fn = compile_trials(trial_fn, len(args), chunk, devices).fn
     starts = list(range(0, n_trials, chunk))
     if progress is None:
         progress = sys.stderr.isatty()

@@ -53,3 +53,14 @@ def test_bad_arguments_give_clear_errors(capsys):
     with pytest.raises(SystemExit):
         cli.main(["study", "no-such-study"])
     assert "invalid choice" in capsys.readouterr().err
+
+
+def test_quick_run_reproduces_the_bias_ranking(quick_run):
+    """The paper's claim at 100 trials: the modified KF beats the classical KF after burn-in
+    (paired 95 % CI below zero; the effect is ~0.08 m against a CI half-width of ~0.005 m),
+    and both bias-reducing filters shrink the radial bias magnitude."""
+    rl = json.loads((quick_run[0] / "relative-localization" / "results.json").read_text())
+    assert rl["paired"]["modified_kf_minus_kf_rmse_steady"]["ci"][1] < 0
+    rb = rl["radial_bias_steady"]
+    assert abs(rb["modified_kf"]) < 0.8 * abs(rb["kf"])
+    assert abs(rb["bias_compensated_kf"]) < abs(rb["modified_kf"])
