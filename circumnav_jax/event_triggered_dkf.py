@@ -16,13 +16,18 @@ with u_i0 = u_i. One step, written for one agent (vmap over agents and trials):
   "event"  -- the paper: direct if visible, else indirect (the trigger), plus consensus;
   "always" -- always-fuse: own direct (if visible) and every visible neighbour's indirect
               measurement fused as independent measurements, plus consensus;
-  "local"  -- local KF: own direct measurement only, no neighbours, no consensus.
+  "local"  -- local KF: own direct measurement only, no neighbours, no consensus;
+  "ci"     -- the event-triggered measurement of the paper, but the consensus replaced by
+              covariance intersection of the measurement-updated estimate with the
+              neighbours' indirect priors (weights proportional to 1 / tr P), which stays
+              consistent whatever the unknown correlations between agents' estimates.
 When no usable measurement and no neighbour prior exist the step predicts only and says
 so in ``Info.mode`` (DESIGN pitfall 6). A NaN measurement counts as not visible; a
 neighbour whose message is missing (mask False or non-finite) is left out of every sum.
 
-Status: first piece of issue 3 (the DKF and its local/always-fuse baselines); the
-centralized oracle, the consistent variant and the occlusion study are still to come.
+Status (issue 3 in progress): the DKF, the local / always-fuse baselines and the
+covariance-intersection variant are here; the centralized oracle is in
+:mod:`circumnav_jax.centralized_kf`; the occlusion study is still to come.
 """
 
 from __future__ import annotations
@@ -33,7 +38,7 @@ import jax.numpy as jnp
 
 __all__ = ["DkfParams", "DkfState", "DkfNeighbours", "DkfInputs", "DkfInfo", "TargetFilter",
            "MODE_DIRECT", "MODE_INDIRECT", "MODE_CONSENSUS_ONLY", "MODE_PREDICT_ONLY",
-           "predict", "event_triggered_dkf", "always_fuse_dkf", "local_kf"]
+           "predict", "event_triggered_dkf", "always_fuse_dkf", "ci_dkf", "local_kf"]
 
 MODE_DIRECT = 0
 """The agent's own stereo measurement was used."""
@@ -163,7 +168,7 @@ def _make_update(mode: str):
             mode_code = jnp.where(own, MODE_DIRECT, MODE_INDIRECT)
             n_ind = n_sees
         else:
-            use_ind = (~own) & (n_sees > 0) if mode == "event" else jnp.zeros((), bool)
+            use_ind = (~own) & (n_sees > 0) if mode in ("event", "ci") else jnp.zeros((), bool)
             denom = jnp.maximum(n_sees, 1.0)
             z_ind = jnp.sum(z_j * w_sees[:, None], 0) / denom
             R_ind = jnp.sum(jnp.where(sees[:, None, None], R_j, 0.0), 0) / (denom * denom)
@@ -179,13 +184,31 @@ def _make_update(mode: str):
         Pj_inv = jnp.linalg.inv(Pj) * w_ok[:, None, None]
         xbar_j = nb.x_prior + nb.x_rel
         diff = jnp.where(ok[:, None], xbar_j - prior.x, 0.0)
-        # eq:updateDKF
-        Pm_inv = jnp.linalg.inv(prior.P)
-        P_inv = Pm_inv + C.T @ Rinv @ C + jnp.sum(Pj_inv, 0)
-        P = jnp.linalg.inv(P_inv)
-        P = 0.5 * (P + P.T)
-        innov = z - C @ prior.x
-        x = prior.x + P @ C.T @ Rinv @ innov + params.epsilon * P @ jnp.einsum("nab,nb->a", Pj_inv, diff)
+        if mode == "ci":
+            # measurement update (information form), then covariance intersection with the
+            # indirect priors: P^-1 = sum_k w_k P_k^-1, x = P sum_k w_k P_k^-1 x_k, w ~ 1 / tr P_k
+            Pm_inv = jnp.linalg.inv(prior.P)
+            Pu = jnp.linalg.inv(Pm_inv + C.T @ Rinv @ C)
+            Pu = 0.5 * (Pu + Pu.T)
+            innov = z - C @ prior.x
+            xu = prior.x + Pu @ C.T @ Rinv @ innov
+            w_self = 1.0 / jnp.trace(Pu)
+            w_j = w_ok / jnp.trace(Pj, axis1=-2, axis2=-1)
+            tot = w_self + jnp.sum(w_j)
+            w_self, w_j = w_self / tot, w_j / tot
+            Pu_inv = jnp.linalg.inv(Pu)
+            P_inv = w_self * Pu_inv + jnp.sum(w_j[:, None, None] * Pj_inv, 0)
+            P = jnp.linalg.inv(P_inv)
+            P = 0.5 * (P + P.T)
+            x = P @ (w_self * Pu_inv @ xu + jnp.einsum("n,nab,nb->a", w_j, Pj_inv, jnp.where(ok[:, None], xbar_j, 0.0)))
+        else:
+            # eq:updateDKF
+            Pm_inv = jnp.linalg.inv(prior.P)
+            P_inv = Pm_inv + C.T @ Rinv @ C + jnp.sum(Pj_inv, 0)
+            P = jnp.linalg.inv(P_inv)
+            P = 0.5 * (P + P.T)
+            innov = z - C @ prior.x
+            x = prior.x + P @ C.T @ Rinv @ innov + params.epsilon * P @ jnp.einsum("nab,nb->a", Pj_inv, diff)
         S = C @ prior.P @ C.T + R
         nis = jnp.where(has_meas, innov @ jnp.linalg.solve(S, innov), 0.0)
         any_nb = jnp.sum(w_ok) > 0
@@ -223,6 +246,12 @@ def event_triggered_dkf(dt: float = 0.1) -> TargetFilter:
 def always_fuse_dkf(dt: float = 0.1) -> TargetFilter:
     """Baseline: neighbours' indirect measurements fused at every step (no trigger), plus consensus."""
     return _make("always", dt, "always_fuse_dkf")
+
+
+def ci_dkf(dt: float = 0.1) -> TargetFilter:
+    """Variant: the paper's event-triggered measurement with covariance intersection in place
+    of the consensus term (consistent under unknown cross-correlations; to be measured)."""
+    return _make("ci", dt, "ci_dkf")
 
 
 def local_kf(dt: float = 0.1) -> TargetFilter:

@@ -108,3 +108,36 @@ def test_jit_and_vmap_over_agents():
     nbs = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (3,) + a.shape), _neighbours())
     post, info = jax.jit(jax.vmap(f.step, in_axes=(0, 0, 0, None)))(states, inputs, nbs, PARAMS)
     assert post.x.shape == (3, 4) and list(np.asarray(info.mode)) == [0, 1, 0]
+
+
+def test_covariance_intersection_variant():
+    f = dkf.ci_dkf(DT)
+    # with no neighbours it is the local KF
+    a, _ = f.step(_state(), _inputs(), _neighbours(mask=(False, False)), PARAMS)
+    b, _ = dkf.local_kf(DT).step(_state(), _inputs(), _neighbours(), PARAMS)
+    np.testing.assert_allclose(a.x, b.x, atol=1e-12)
+    np.testing.assert_allclose(a.P, b.P, atol=1e-12)
+    # fusing with neighbours never claims more information than the sum of the parts and is PD
+    post, _ = f.step(_state(), _inputs(), _neighbours(), PARAMS)
+    ev = np.linalg.eigvalsh(np.asarray(post.P))
+    assert np.all(ev > 0)
+    lit, _ = dkf.event_triggered_dkf(DT).step(_state(), _inputs(), _neighbours(), PARAMS)
+    assert np.trace(np.asarray(post.P)) >= np.trace(np.asarray(lit.P))  # CI is the more cautious
+
+
+def test_centralized_kf_fuses_every_visible_measurement():
+    from circumnav_jax import centralized_kf as ckf
+
+    s = ckf.init(jnp.zeros(4), 10.0 * jnp.eye(4))
+    p_true = jnp.asarray([[2.0, 0.0], [-2.0, 0.0]])
+    p0 = np.array([0.3, -0.2])
+    q = p_true - p0
+    R = jnp.broadcast_to(1e-4 * jnp.eye(2), (2, 2, 2))
+    s1, info = ckf.step(s, q, R, p_true, np.full(4, 1e-3), DT)
+    assert int(info.n_used) == 2 and np.allclose(s1.x[:2], p0, atol=1e-3)
+    s2, info = ckf.step(s, q.at[0].set(jnp.nan), R, p_true, np.full(4, 1e-3), DT)
+    assert int(info.n_used) == 1 and np.trace(np.asarray(s2.P)) > np.trace(np.asarray(s1.P))
+    s3, info = ckf.step(s, jnp.full((2, 2), jnp.nan), R, p_true, np.full(4, 1e-3), DT)
+    assert not bool(info.updated) and np.all(np.isfinite(np.asarray(s3.x)))
+    np.testing.assert_allclose(ckf.relative_estimate(s1, jnp.asarray([2.0, 0.0, 0.0, 0.0]))[:2],
+                               p_true[0] - p0, atol=1e-3)
