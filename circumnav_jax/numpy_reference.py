@@ -499,3 +499,75 @@ def uwb_preprocess_numpy(d_raw, sigma_star, beta, reset_after: int):
         d, n_rej, out[:, t], _ = uwb_filter_period_numpy(d, n_rej, d_raw[:, t], sigma_star, beta,
                                                          reset_after)
     return out
+
+
+# ---------------------------------------------------------------------------------------
+# Event-triggered DKF (paper Sec. IV-B), one agent, one step, loops over neighbours.
+# ---------------------------------------------------------------------------------------
+
+def dkf_step_numpy(mode: str, x, P, q_own, R_own, u_prev, nb: dict, q_diag, epsilon, dt: float = 0.1):
+    """eq:predictDKF, eq:measrement_model_target and eq:updateDKF written out per neighbour.
+
+    ``nb`` holds lists (or arrays with a leading neighbour axis) ``mask, q, R_q, x_prior,
+    P_prior, x_rel, P_rel`` as in :class:`circumnav_jax.event_triggered_dkf.DkfNeighbours`.
+    ``mode`` is "event", "always", "local" or "ci" (same meaning as the JAX filter).
+    Returns (x, P, mode_code) with mode codes 0 direct, 1 indirect, 2 consensus only, 3 predict only.
+    """
+    A = np.block([[np.eye(2), dt * np.eye(2)], [np.zeros((2, 2)), np.eye(2)]])
+    C = np.hstack([np.eye(2), np.zeros((2, 2))])
+    u = np.asarray(u_prev, float) if np.all(np.isfinite(u_prev)) else np.zeros(2)
+    xb = A @ np.asarray(x, float) + np.concatenate([np.zeros(2), dt * u])
+    Pm = A @ np.asarray(P, float) @ A.T + np.diag(q_diag)
+    Pm = 0.5 * (Pm + Pm.T)
+
+    neighbours = []
+    if mode != "local":
+        for j in range(len(nb["mask"])):
+            fields = [np.asarray(nb[k][j], float) for k in ("x_prior", "P_prior", "x_rel", "P_rel")]
+            if nb["mask"][j] and all(np.all(np.isfinite(f)) for f in fields):
+                neighbours.append(dict(q=np.asarray(nb["q"][j], float), R=np.asarray(nb["R_q"][j], float),
+                                       x_prior=fields[0], P_prior=fields[1], x_rel=fields[2], P_rel=fields[3]))
+    seeing = [n for n in neighbours if np.all(np.isfinite(n["q"]))]
+    own = bool(np.all(np.isfinite(q_own)))
+
+    # measurement (eq:direct_measure, eq:indirect_measure, eq:measrement_model_target)
+    meas = []  # list of (z, R) fused as independent measurements
+    code = 0
+    if mode == "always":
+        if own:
+            meas.append((np.asarray(q_own, float), np.asarray(R_own, float)))
+        meas += [(n["q"] + n["x_rel"][:2], n["R"] + n["P_rel"][:2, :2]) for n in seeing]
+        code = 0 if own else 1
+    elif own:
+        meas.append((np.asarray(q_own, float), np.asarray(R_own, float)))
+    elif seeing and mode in ("event", "ci"):
+        m = len(seeing)
+        z = sum(n["q"] + n["x_rel"][:2] for n in seeing) / m
+        R = sum(n["R"] + n["P_rel"][:2, :2] for n in seeing) / m ** 2
+        meas.append((z, R))
+        code = 1
+    if not meas:
+        code = 2 if neighbours else 3
+        if not neighbours:
+            return xb, Pm, code
+
+    info_mat = np.linalg.inv(Pm) + sum(C.T @ np.linalg.inv(R) @ C for _, R in meas)
+    info_corr = sum(C.T @ np.linalg.inv(R) @ (z - C @ xb) for z, R in meas) if meas else np.zeros(4)
+    indirect = [(n["x_prior"] + n["x_rel"], n["P_prior"] + n["P_rel"]) for n in neighbours]
+    if mode == "ci":
+        Pu = np.linalg.inv(info_mat)
+        Pu = 0.5 * (Pu + Pu.T)
+        xu = xb + Pu @ info_corr
+        parts = [(xu, Pu)] + indirect
+        w = np.array([1.0 / np.trace(Pk) for _, Pk in parts])
+        w = w / w.sum()
+        Pn = np.linalg.inv(sum(wk * np.linalg.inv(Pk) for wk, (_, Pk) in zip(w, parts)))
+        Pn = 0.5 * (Pn + Pn.T)
+        xn = Pn @ sum(wk * np.linalg.inv(Pk) @ xk for wk, (xk, Pk) in zip(w, parts))
+        return xn, Pn, code
+    # eq:updateDKF
+    Pn = np.linalg.inv(info_mat + sum(np.linalg.inv(Pj) for _, Pj in indirect))
+    Pn = 0.5 * (Pn + Pn.T)
+    consensus = sum(np.linalg.inv(Pj) @ (xj - xb) for xj, Pj in indirect) if indirect else np.zeros(4)
+    xn = xb + Pn @ info_corr + epsilon * Pn @ consensus
+    return xn, Pn, code

@@ -141,3 +141,41 @@ def test_centralized_kf_fuses_every_visible_measurement():
     assert not bool(info.updated) and np.all(np.isfinite(np.asarray(s3.x)))
     np.testing.assert_allclose(ckf.relative_estimate(s1, jnp.asarray([2.0, 0.0, 0.0, 0.0]))[:2],
                                p_true[0] - p0, atol=1e-3)
+
+
+def _random_case(rng, n=3):
+    A = rng.normal(size=(4, 4))
+    q_own = rng.normal(size=2) if rng.uniform() < 0.5 else np.full(2, np.nan)
+    nb = dict(
+        mask=rng.uniform(size=n) < 0.8,
+        q=np.where(rng.uniform(size=(n, 1)) < 0.6, rng.normal(size=(n, 2)), np.nan),
+        R_q=np.stack([0.01 * np.eye(2) + 0.005 * np.diag(rng.uniform(size=2)) for _ in range(n)]),
+        x_prior=rng.normal(size=(n, 4)),
+        P_prior=np.stack([(lambda B: B @ B.T + 0.1 * np.eye(4))(rng.normal(size=(4, 4)) * 0.3) for _ in range(n)]),
+        x_rel=rng.normal(size=(n, 4)),
+        P_rel=np.stack([(lambda B: B @ B.T + 0.05 * np.eye(4))(rng.normal(size=(4, 4)) * 0.2) for _ in range(n)]),
+    )
+    return dict(x=rng.normal(size=4), P=A @ A.T * 0.1 + 0.2 * np.eye(4), q_own=q_own,
+                R_own=0.02 * np.eye(2), u_prev=rng.normal(size=2), nb=nb)
+
+
+def test_matches_the_numpy_oracle_for_every_mode():
+    """JAX vs circumnav_jax.numpy_reference.dkf_step_numpy on 40 random cases per mode
+    (random visibility, missing messages), f64, |diff| <= 1e-12 + 1e-9 |oracle|."""
+    from circumnav_jax import numpy_reference as nr
+
+    rng = np.random.default_rng(7)
+    filters = {"event": dkf.event_triggered_dkf(DT), "always": dkf.always_fuse_dkf(DT),
+               "local": dkf.local_kf(DT), "ci": dkf.ci_dkf(DT)}
+    steps = {m: jax.jit(f.step) for m, f in filters.items()}
+    for _ in range(40):
+        c = _random_case(rng)
+        nbj = dkf.DkfNeighbours(**{k: jnp.asarray(v) for k, v in c["nb"].items()})
+        inp = dkf.DkfInputs(jnp.asarray(c["q_own"]), jnp.asarray(c["R_own"]), jnp.asarray(c["u_prev"]))
+        for mode, step in steps.items():
+            post, info = step(dkf.DkfState(jnp.asarray(c["x"]), jnp.asarray(c["P"])), inp, nbj, PARAMS)
+            x, P, code = nr.dkf_step_numpy(mode, c["x"], c["P"], c["q_own"], c["R_own"], c["u_prev"], c["nb"],
+                                           PARAMS.q, float(PARAMS.epsilon), DT)
+            np.testing.assert_allclose(post.x, x, rtol=1e-9, atol=1e-12, err_msg=mode)
+            np.testing.assert_allclose(post.P, P, rtol=1e-9, atol=1e-12, err_msg=mode)
+            assert int(info.mode) == code, mode
