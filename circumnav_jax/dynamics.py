@@ -9,17 +9,9 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-__all__ = ["A_matrix", "B_matrix", "double_integrator_step", "circle_reference", "tracking_control"]
+__all__ = ["double_integrator_step", "circle_reference", "tracking_control"]
 
 
-def A_matrix(dt, dtype=jnp.float64):
-    I = jnp.eye(2, dtype=dtype)
-    Z = jnp.zeros((2, 2), dtype)
-    return jnp.block([[I, dt * I], [Z, I]])
-
-
-def B_matrix(dt, dtype=jnp.float64):
-    return jnp.concatenate([jnp.zeros((2, 2), dtype), dt * jnp.eye(2, dtype=dtype)])
 
 
 def double_integrator_step(x, u, w, dt):

@@ -16,8 +16,8 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-__all__ = ["ZERO", "mm", "T", "add", "sub", "scale", "eye", "inv2", "inv2_sym", "inv3_sym",
-           "to_lists", "to_array", "vec", "unvec", "quad_form", "symmetrize_upper"]
+__all__ = ["ZERO", "mm", "T", "add", "sub", "inv2", "inv3_sym",
+           "to_lists", "to_array", "vec", "quad_form", "symmetrize_upper"]
 
 ZERO = 0  # a structural zero: skipped by every operation below
 
@@ -76,22 +76,12 @@ def sub(A, B):
     return [[_add(a, _neg(b)) for a, b in zip(ra, rb)] for ra, rb in zip(A, B)]
 
 
-def scale(A, c):
-    return [[_mul(a, c) for a in r] for r in A]
-
-
-def eye(n):
-    return [[1.0 if i == j else ZERO for j in range(n)] for i in range(n)]
 
 
 def vec(v):
     """Column vector (n x 1) from a list."""
     return [[e] for e in v]
 
-
-def unvec(V):
-    """List from a column vector."""
-    return [r[0] for r in V]
 
 
 def quad_form(v, A):
@@ -105,12 +95,6 @@ def inv2(S):
     idet = 1.0 / (a * d - b * c)
     return [[d * idet, -b * idet], [-c * idet, a * idet]]
 
-
-def inv2_sym(S):
-    """Inverse of a symmetric 2x2 by cofactors."""
-    a, b, d = S[0][0], S[0][1], S[1][1]
-    idet = 1.0 / (a * d - b * b)
-    return [[d * idet, -b * idet], [-b * idet, a * idet]]
 
 
 def inv3_sym(S):

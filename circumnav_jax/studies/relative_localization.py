@@ -122,7 +122,7 @@ def trial(key, params: Params, scenario: Scenario):
     return out
 
 
-def _summaries(res: dict, scenario: Scenario, n: int) -> dict:
+def _summaries(res: dict) -> dict:
     """Monte-Carlo summaries with CIs for every method."""
     s = {}
     for name in _all_methods():
@@ -165,7 +165,7 @@ def run(config: StudyConfig = StudyConfig(), out_dir: str | None = None, scenari
     compiled = compile_trials(trial_fn, 1, chunk)
     res = run_trials(trial_fn, key, config.trials, params, compiled=compiled, desc="relative-localization",
                      progress=config.progress)
-    summ = _summaries(res, scenario, config.trials)
+    summ = _summaries(res)
     anees_bounds = metrics.chi2_mean_bounds(2, config.trials)
     paired = {
         "modified_kf_minus_kf_rmse_steady": metrics.paired_difference(
@@ -188,7 +188,7 @@ def run(config: StudyConfig = StudyConfig(), out_dir: str | None = None, scenari
             **{k: np.asarray(v, np.asarray(params.noise.vio_sigma).dtype) for k, v in changes.items()}))
         r = run_trials(trial_fn, jax.random.fold_in(key, 10_000 + len(hyp)), nh, hp, compiled=compiled, desc=hname,
                        progress=config.progress)
-        hs = _summaries(r, scenario, nh)
+        hs = _summaries(r)
         ranking = sorted(METHODS, key=lambda m: hs[m]["rmse_steady"])
         hyp[hname] = {
             "description": HYPOTHESIS_TEXT[hname], "trials": nh,
