@@ -13,7 +13,8 @@ __version__ = "0.1.0"
 _SUBMODULES = (
     "scenario", "smallmat", "dynamics", "sensors", "uwb_preprocessing", "relative_kf", "rls",
     "relative_filters", "simulation", "montecarlo", "metrics", "numpy_reference", "bench", "cli",
-    "stereo", "visibility", "event_triggered_dkf", "centralized_kf",
+    "stereo", "visibility", "event_triggered_dkf", "centralized_kf", "open_loop_simulation",
+    "cooperative_estimation",
     "studies",
 )
 

@@ -13,6 +13,8 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
+from .smallmat import inv2_array, inv4_array
+
 __all__ = ["CentralState", "CentralInfo", "init", "step", "relative_estimate"]
 
 
@@ -52,8 +54,8 @@ def step(state: CentralState, q_all, R_all, p_true, q_diag, dt: float):
     seen = jnp.all(jnp.isfinite(q_all), -1)
     w = seen.astype(dtype)
     z = jnp.where(seen[:, None], p_true - q_all, 0.0)
-    Rinv = jnp.linalg.inv(jnp.where(seen[:, None, None], R_all, I)) * w[:, None, None]
-    P = jnp.linalg.inv(jnp.linalg.inv(Pm) + C.T @ jnp.sum(Rinv, 0) @ C)
+    Rinv = inv2_array(jnp.where(seen[:, None, None], R_all, I)) * w[:, None, None]
+    P = inv4_array(inv4_array(Pm) + C.T @ jnp.sum(Rinv, 0) @ C)
     P = 0.5 * (P + P.T)
     innov_info = jnp.einsum("nab,nb->a", Rinv, z - (C @ xb)[None, :])
     x = xb + P @ C.T @ innov_info

@@ -1,6 +1,7 @@
 """The ``circumnav`` command.
 
   circumnav study relative-localization --trials M --seed S --out DIR [--json]
+  circumnav study dkf-occlusion --trials M --seed S --out DIR [--json]
   circumnav reproduce [--quick] [--out DIR] [--json]
   circumnav bench [--json] [--trials N] [--steps T]
 
@@ -17,7 +18,7 @@ import os
 import sys
 import time
 
-STUDIES = ("relative-localization",)
+STUDIES = ("relative-localization", "dkf-occlusion")
 
 
 def _setup(float32: bool = False) -> None:
@@ -48,6 +49,14 @@ def _study(name: str, trials: int, seed: int, out: str | None, quick: bool = Fal
                              chunk_size=chunk_size or min(hyp, trials), progress=False if quiet else None)
         params = default_params(np.float32 if float32 else np.float64)
         return rl.main_summary(rl.run(cfg, out_dir=out, params=params))
+    if name == "dkf-occlusion":
+        from .scenario import default_params
+        from .studies import dkf_occlusion as dk
+
+        cfg = dk.StudyConfig(trials=trials, seed=seed, chunk_size=chunk_size, progress=False if quiet else None,
+                             sensitivity_trials=20 if quick else 100)
+        params = default_params(np.float32 if float32 else np.float64)
+        return dk.main_summary(dk.run(cfg, out_dir=out, params=params))
     raise ValueError(f"unknown study {name!r}; available: {', '.join(STUDIES)}")
 
 
@@ -68,6 +77,14 @@ def _print_human(name, s, out):
         print(f"{'method':22s} {'RMSE':>8s} {'steady':>8s} {'radial':>8s} {'ANEES':>8s}")
         for m in s["rmse"]:
             print(f"{m:22s} {s['rmse'][m]:8.3f} {s['rmse_steady'][m]:8.3f} {s['radial_bias_steady'][m]:+8.3f} {s['anees'][m]:8.2f}")
+    if "rmse_occluded" in s:
+        for label, v in (("still target", s), ("walking target", s["walking"])):
+            print(f"{label}: {'method':26s} {'visible':>8s} {'occluded':>9s} {'ANEES':>9s}")
+            for m in v["rmse_visible"]:
+                print(f"{'':16s}{m:26s} {v['rmse_visible'][m]:8.3f} {v['rmse_occluded'][m]:9.3f} {v['anees'][m]:9.3g}")
+        d = s["visible_diff_event_minus_always"]
+        print(f"event - always-fuse DKF, visible: {d['mean']:+.4f} m [{d['ci'][0]:+.4f}, {d['ci'][1]:+.4f}]; "
+              f"indirect share {100 * s['indirect_share']:.1f} %; ANEES bounds [{s['anees_bounds'][0]:.2f}, {s['anees_bounds'][1]:.2f}]")
     if out:
         print(f"report: {os.path.join(out, 'report.md')}")
 

@@ -25,9 +25,9 @@ When no usable measurement and no neighbour prior exist the step predicts only a
 so in ``Info.mode`` (DESIGN pitfall 6). A NaN measurement counts as not visible; a
 neighbour whose message is missing (mask False or non-finite) is left out of every sum.
 
-Status (issue 3 in progress): the DKF, the local / always-fuse baselines and the
-covariance-intersection variant are here; the centralized oracle is in
-:mod:`circumnav_jax.centralized_kf`; the occlusion study is still to come.
+The network step (all agents, message exchange) is
+:func:`circumnav_jax.cooperative_estimation.target_step`; the centralized oracle is in
+:mod:`circumnav_jax.centralized_kf`; the ``dkf-occlusion`` study measures all of them.
 """
 
 from __future__ import annotations
@@ -35,6 +35,8 @@ from __future__ import annotations
 from typing import Callable, NamedTuple
 
 import jax.numpy as jnp
+
+from .smallmat import inv2_array, inv4_array
 
 __all__ = ["DkfParams", "DkfState", "DkfNeighbours", "DkfInputs", "DkfInfo", "TargetFilter",
            "MODE_DIRECT", "MODE_INDIRECT", "MODE_CONSENSUS_ONLY", "MODE_PREDICT_ONLY",
@@ -157,13 +159,13 @@ def _make_update(mode: str):
 
         if mode == "always":
             # own direct plus every visible neighbour's indirect, as independent measurements
-            Rinv_own = jnp.where(own, jnp.linalg.inv(jnp.where(own, inputs.R_q, jnp.eye(2, dtype=dtype))), 0.0)
-            Rinv_j = jnp.linalg.inv(R_j) * w_sees[:, None, None]
+            Rinv_own = jnp.where(own, inv2_array(jnp.where(own, inputs.R_q, jnp.eye(2, dtype=dtype))), 0.0)
+            Rinv_j = inv2_array(R_j) * w_sees[:, None, None]
             info_mat = Rinv_own + jnp.sum(Rinv_j, 0)
             info_vec = Rinv_own @ q_own + jnp.einsum("nab,nb->a", Rinv_j, z_j)
             has_meas = own | (n_sees > 0)
             safe = jnp.where(has_meas, info_mat, jnp.eye(2, dtype=dtype))
-            R = jnp.linalg.inv(safe)
+            R = inv2_array(safe)
             z = R @ info_vec
             mode_code = jnp.where(own, MODE_DIRECT, MODE_INDIRECT)
             n_ind = n_sees
@@ -178,17 +180,17 @@ def _make_update(mode: str):
             mode_code = jnp.where(own, MODE_DIRECT, MODE_INDIRECT)
             n_ind = jnp.where(use_ind, n_sees, 0.0)
 
-        Rinv = jnp.linalg.inv(R) * has_meas.astype(dtype)
+        Rinv = inv2_array(R) * has_meas.astype(dtype)
         # consensus on the indirect priors xbar^j_i0 = xbar^j_j0 + xhat_ij, P^j = P^-_j0 + P^+_ij
         Pj = jnp.where(ok[:, None, None], nb.P_prior + nb.P_rel, eye4)
-        Pj_inv = jnp.linalg.inv(Pj) * w_ok[:, None, None]
+        Pj_inv = inv4_array(Pj) * w_ok[:, None, None]
         xbar_j = nb.x_prior + nb.x_rel
         diff = jnp.where(ok[:, None], xbar_j - prior.x, 0.0)
         if mode == "ci":
             # measurement update (information form), then covariance intersection with the
             # indirect priors: P^-1 = sum_k w_k P_k^-1, x = P sum_k w_k P_k^-1 x_k, w ~ 1 / tr P_k
-            Pm_inv = jnp.linalg.inv(prior.P)
-            Pu = jnp.linalg.inv(Pm_inv + C.T @ Rinv @ C)
+            Pm_inv = inv4_array(prior.P)
+            Pu = inv4_array(Pm_inv + C.T @ Rinv @ C)
             Pu = 0.5 * (Pu + Pu.T)
             innov = z - C @ prior.x
             xu = prior.x + Pu @ C.T @ Rinv @ innov
@@ -196,21 +198,21 @@ def _make_update(mode: str):
             w_j = w_ok / jnp.trace(Pj, axis1=-2, axis2=-1)
             tot = w_self + jnp.sum(w_j)
             w_self, w_j = w_self / tot, w_j / tot
-            Pu_inv = jnp.linalg.inv(Pu)
+            Pu_inv = inv4_array(Pu)
             P_inv = w_self * Pu_inv + jnp.sum(w_j[:, None, None] * Pj_inv, 0)
-            P = jnp.linalg.inv(P_inv)
+            P = inv4_array(P_inv)
             P = 0.5 * (P + P.T)
             x = P @ (w_self * Pu_inv @ xu + jnp.einsum("n,nab,nb->a", w_j, Pj_inv, jnp.where(ok[:, None], xbar_j, 0.0)))
         else:
             # eq:updateDKF
-            Pm_inv = jnp.linalg.inv(prior.P)
+            Pm_inv = inv4_array(prior.P)
             P_inv = Pm_inv + C.T @ Rinv @ C + jnp.sum(Pj_inv, 0)
-            P = jnp.linalg.inv(P_inv)
+            P = inv4_array(P_inv)
             P = 0.5 * (P + P.T)
             innov = z - C @ prior.x
             x = prior.x + P @ C.T @ Rinv @ innov + params.epsilon * P @ jnp.einsum("nab,nb->a", Pj_inv, diff)
         S = C @ prior.P @ C.T + R
-        nis = jnp.where(has_meas, innov @ jnp.linalg.solve(S, innov), 0.0)
+        nis = jnp.where(has_meas, innov @ (inv2_array(S) @ innov), 0.0)
         any_nb = jnp.sum(w_ok) > 0
         mode_code = jnp.where(has_meas, mode_code, jnp.where(any_nb, MODE_CONSENSUS_ONLY, MODE_PREDICT_ONLY))
         nothing = ~has_meas & ~any_nb

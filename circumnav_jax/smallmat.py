@@ -17,7 +17,8 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 __all__ = ["ZERO", "mm", "T", "add", "sub", "inv2", "inv3_sym",
-           "to_lists", "to_array", "vec", "quad_form", "symmetrize_upper"]
+           "to_lists", "to_array", "vec", "quad_form", "symmetrize_upper",
+           "inv2_array", "inv4_array"]
 
 ZERO = 0  # a structural zero: skipped by every operation below
 
@@ -132,3 +133,32 @@ def to_array(A, like):
         return z if _is_zero(e) else jnp.asarray(e, dtype=z.dtype) + z
 
     return jnp.stack([jnp.stack([fill(e) for e in row], axis=-1) for row in A], axis=-2)
+
+
+# ---- array-level closed-form inverses (batched over leading axes) ---------------------
+# jnp.linalg.inv of a 4x4 is a LAPACK call per matrix on CPU (~0.7 us each under vmap);
+# these closed forms are a few fused elementwise loops (~10x faster) and differentiable.
+
+def inv2_array(M):
+    """Inverse of (..., 2, 2) matrices by the adjugate formula."""
+    a, b, c, d = M[..., 0, 0], M[..., 0, 1], M[..., 1, 0], M[..., 1, 1]
+    det = a * d - b * c
+    row0 = jnp.stack([d, -b], axis=-1)
+    row1 = jnp.stack([-c, a], axis=-1)
+    return jnp.stack([row0, row1], axis=-2) / det[..., None, None]
+
+
+def inv4_array(M):
+    """Inverse of (..., 4, 4) matrices with invertible leading 2x2 block (e.g. SPD), by
+    2x2 blocks and the Schur complement S = D - C A^-1 B:
+    [[A^-1 + A^-1 B S^-1 C A^-1, -A^-1 B S^-1], [-S^-1 C A^-1, S^-1]]."""
+    A, B = M[..., :2, :2], M[..., :2, 2:]
+    C, D = M[..., 2:, :2], M[..., 2:, 2:]
+    Ai = inv2_array(A)
+    AiB = Ai @ B
+    CAi = C @ Ai
+    Si = inv2_array(D - C @ AiB)
+    TR = -AiB @ Si
+    TL = Ai - TR @ CAi
+    BL = -Si @ CAi
+    return jnp.concatenate([jnp.concatenate([TL, TR], axis=-1), jnp.concatenate([BL, Si], axis=-1)], axis=-2)

@@ -40,6 +40,28 @@ def test_reproduce_writes_report_figures_and_json(quick_run):
     assert (out / "report.md").exists() and json.loads((out / "results.json").read_text())["quick"] is True
 
 
+def test_reproduce_includes_dkf_occlusion(quick_run):
+    out, summary = quick_run
+    dk = summary["studies"]["dkf-occlusion"]
+    methods = {"event_dkf", "local_kf", "always_fuse_dkf", "centralized_kf", "ci_dkf"}
+    for key in ("rmse_visible", "rmse_occluded", "anees"):
+        assert methods <= set(dk[key]) and methods <= set(dk["walking"][key]), key
+    assert dk["trials"] == 100 and 0 < dk["indirect_share"] < 1 and dk["seconds"] > 0
+    assert set(dk["visible_diff_event_minus_always"]) >= {"mean", "ci"}
+    d = out / "dkf-occlusion"
+    for f in ("report.md", "results.json", "fig7_still.png", "fig7_walking.png", "error_since_occlusion.png",
+              "anees.png", "rmse_visible_occluded.png"):
+        assert (d / f).stat().st_size > 0, f
+    # robust at 100 trials (effects are 5-20 CI half-widths in the 500-trial study): the oracle
+    # is best while occluded; with the walking target the local KF is worst; the paper's
+    # literal update is inconsistent (ANEES ~ 25 and ~ 90 against an upper bound ~ 2.3)
+    for v in (dk, dk["walking"]):
+        occ = v["rmse_occluded"]
+        assert occ["centralized_kf"] == min(occ[m] for m in methods)
+        assert v["anees"]["event_dkf"] > dk["anees_bounds"][1]
+    assert dk["walking"]["rmse_occluded"]["local_kf"] == max(dk["walking"]["rmse_occluded"][m] for m in methods)
+
+
 def test_quick_run_shows_the_kf_shrinkage(quick_run):
     # 100 trials: the classical KF's steady radial bias CI lies below zero (inside the circle)
     rl = json.loads((quick_run[0] / "relative-localization" / "results.json").read_text())

@@ -1,6 +1,7 @@
-"""Event-triggered DKF (paper Sec. IV-B) and its local / always-fuse baselines: first tests.
+"""Event-triggered DKF (paper Sec. IV-B) and its local / always-fuse / CI baselines, one agent.
 
-The full issue-3 test set (numpy oracle, centralized bound, occlusion study) is still to come.
+The network step, the centralized bound and the occlusion study: tests/test_dkf_occlusion.py;
+the numpy oracle: tests/test_oracle.py.
 """
 
 import jax
