@@ -17,10 +17,12 @@ with u_i0 = u_i. One step, written for one agent (vmap over agents and trials):
   "always" -- always-fuse: own direct (if visible) and every visible neighbour's indirect
               measurement fused as independent measurements, plus consensus;
   "local"  -- local KF: own direct measurement only, no neighbours, no consensus;
-  "ci"     -- the event-triggered measurement of the paper, but the consensus replaced by
-              covariance intersection of the measurement-updated estimate with the
-              neighbours' indirect priors (weights proportional to 1 / tr P), which stays
-              consistent whatever the unknown correlations between agents' estimates.
+  "ci"     -- the paper's trigger, fused consistently: the own direct measurement by a Kalman
+              update, an indirect measurement (whose relative-filter error is correlated in
+              time, so repeated Kalman updates would count it again every step) and the
+              neighbours' indirect priors by covariance intersection (fast-CI weights
+              proportional to 1 / tr P), which stays consistent whatever the unknown
+              correlations between the agents' estimates.
 When no usable measurement and no neighbour prior exist the step predicts only and says
 so in ``Info.mode`` (DESIGN pitfall 6). A NaN measurement counts as not visible; a
 neighbour whose message is missing (mask False or non-finite) is left out of every sum.
@@ -189,11 +191,17 @@ def _make_update(mode: str):
         if mode == "ci":
             # measurement update (information form), then covariance intersection with the
             # indirect priors: P^-1 = sum_k w_k P_k^-1, x = P sum_k w_k P_k^-1 x_k, w ~ 1 / tr P_k
+            # The own (white) measurement is a Kalman update; the indirect one carries the
+            # relative filter's slowly varying error, which repeated Kalman updates would treat
+            # as white, so it is fused by covariance intersection with the prior too (fast CI:
+            # weights ~ 1 / tr of the position blocks).
             Pm_inv = inv4_array(prior.P)
-            Pu = inv4_array(Pm_inv + C.T @ Rinv @ C)
+            tr_p = jnp.trace(prior.P[:2, :2])
+            w_m = jnp.where(use_ind & ~own, tr_p / (tr_p + jnp.trace(R)), 0.0)
+            Pu = inv4_array((1.0 - w_m) * Pm_inv+ C.T @ (Rinv * jnp.where(own, 1.0, w_m)) @ C)
             Pu = 0.5 * (Pu + Pu.T)
             innov = z - C @ prior.x
-            xu = prior.x + Pu @ C.T @ Rinv @ innov
+            xu = prior.x + Pu @ C.T @ (Rinv * jnp.where(own, 1.0, w_m)) @ innov
             w_self = 1.0 / jnp.trace(Pu)
             w_j = w_ok / jnp.trace(Pj, axis1=-2, axis2=-1)
             tot = w_self + jnp.sum(w_j)
@@ -251,8 +259,9 @@ def always_fuse_dkf(dt: float = 0.1) -> TargetFilter:
 
 
 def ci_dkf(dt: float = 0.1) -> TargetFilter:
-    """Variant: the paper's event-triggered measurement with covariance intersection in place
-    of the consensus term (consistent under unknown cross-correlations; to be measured)."""
+    """Variant: the paper's event trigger with covariance intersection for the indirect
+    measurement and the consensus (consistent under unknown correlations; measured in the
+    dkf-occlusion study)."""
     return _make("ci", dt, "ci_dkf")
 
 

@@ -555,9 +555,17 @@ def dkf_step_numpy(mode: str, x, P, q_own, R_own, u_prev, nb: dict, q_diag, epsi
     info_corr = sum(C.T @ np.linalg.inv(R) @ (z - C @ xb) for z, R in meas) if meas else np.zeros(4)
     indirect = [(n["x_prior"] + n["x_rel"], n["P_prior"] + n["P_rel"]) for n in neighbours]
     if mode == "ci":
-        Pu = np.linalg.inv(info_mat)
-        Pu = 0.5 * (Pu + Pu.T)
-        xu = xb + Pu @ info_corr
+        if meas and not own:  # the indirect measurement: covariance intersection with the prior
+            (z, R), = meas
+            w = np.trace(Pm[:2, :2]) / (np.trace(Pm[:2, :2]) + np.trace(R))
+            Rw = np.linalg.inv(R) * w
+            Pu = np.linalg.inv((1 - w) * np.linalg.inv(Pm) + C.T @ Rw @ C)
+            Pu = 0.5 * (Pu + Pu.T)
+            xu = xb + Pu @ C.T @ Rw @ (z - C @ xb)
+        else:
+            Pu = np.linalg.inv(info_mat)
+            Pu = 0.5 * (Pu + Pu.T)
+            xu = xb + Pu @ info_corr
         parts = [(xu, Pu)] + indirect
         w = np.array([1.0 / np.trace(Pk) for _, Pk in parts])
         w = w / w.sum()

@@ -15,7 +15,8 @@ UWB/VIO, and the target filters on its stereo measurement and the neighbour's me
 
 * ``event_dkf`` -- the paper's event-triggered DKF, literally (eq:direct_measure ... eq:updateDKF);
 * ``always_fuse_dkf`` -- neighbours' indirect measurements fused at every step;
-* ``ci_dkf`` -- the event-triggered measurement with covariance intersection for the consensus;
+* ``ci_dkf`` -- the paper's trigger with covariance intersection for the indirect measurement and
+  the consensus (this project's consistent variant);
 * ``local_kf`` -- own measurements only;
 * ``centralized_kf`` -- the oracle with every quadrotor's true position (the lower bound);
 * diagnostics ``event_dkf_true_rel`` and ``always_fuse_dkf_true_rel``: the same filters fed

@@ -280,10 +280,14 @@ def _discussion(s) -> str:
         f"{_f(st['rmse_visible']['event_dkf_true_rel'])} m (still) and {_f(wk['rmse_visible']['event_dkf_true_rel'])} m "
         "(walking): a small P_ij makes P^j = P^-_j0 + P^+_ij small and the double counting larger. The modified KF's "
         "conservative P_ij is what keeps the paper's filter usable.",
-        "* **Covariance intersection** (ci_dkf: the paper's event-triggered measurement, consensus replaced by CI "
-        "with weights ~ 1/tr P) does not count the neighbour's information twice; it stays below 0.5 m while occluded "
-        f"({_f(st['rmse_occluded']['ci_dkf'])} m still, {_f(wk['rmse_occluded']['ci_dkf'])} m walking) and its ANEES "
-        f"({st['anees']['ci_dkf']:.2f}, {wk['anees']['ci_dkf']:.2f}) is close to the bounds.",
+        "* **Covariance intersection** (ci_dkf: the paper's trigger; its own direct measurement by a Kalman update, "
+        "the indirect measurement and the neighbour's indirect prior by covariance intersection, fast-CI weights "
+        "~ 1/tr P). The indirect measurement's error is mostly the relative filter's, which changes slowly; fused by "
+        "Kalman updates at 10 Hz it would be counted as new information every step. CI never counts it twice, so it "
+        "errs on the conservative side while occluded (ANEES "
+        f"{st['anees_occluded']['ci_dkf']:.2f} still, {wk['anees_occluded']['ci_dkf']:.2f} walking) and stays below "
+        f"0.5 m ({_f(st['rmse_occluded']['ci_dkf'])} m still, {_f(wk['rmse_occluded']['ci_dkf'])} m walking); overall "
+        f"ANEES {st['anees']['ci_dkf']:.2f} (still) and {wk['anees']['ci_dkf']:.2f} (walking).",
         f"* **Local KF.** Coasting on u_i alone while the quadrotor's own 0.2 m/s^2 disturbance is unobserved, its "
         f"occluded RMSE is {_f(st['rmse_occluded']['local_kf'])} m for the still target and "
         f"{_f(wk['rmse_occluded']['local_kf'])} m for the walking one; see the error-since-occlusion figure for how it "
