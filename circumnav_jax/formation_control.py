@@ -1,0 +1,134 @@
+"""Formation and yaw control (paper Sec. V "Circumnavigation Control"), per agent, pure.
+
+* :func:`oscillator_gains` -- the gain vector G for the number of live agents: G_l = g for
+  1 <= l <= floor(N/2), 0 above, which makes the evenly spaced (splay) state the stable one
+  (Sepulchre, Paley, Leonard 2007; DESIGN pitfall 1). It is recomputed whenever N changes.
+* :func:`oscillator_step` -- eq:oscillator,
+  theta_i <- theta_i + Delta_theta + dt sum_j sum_l G_l / (l N) sin(l (theta_i - theta_j)),
+  over the live agents j (the self term is zero).
+* :func:`desired_states` -- eq:desired_pos_i0 and eq:desired_pos_ij; v*_i0 uses p*_i0
+  (DESIGN pitfall 7).
+* :func:`formation_control` -- eq:formationtrackingcontrol with the saturation
+  s(U, u) = min(U, ||u||) / ||u|| u, the PD term u1 over neighbours and the target, the
+  radius term u2 and the feed-forward (R_Delta_theta - I) v*_i0 / dt.
+* :func:`yaw_control` -- eq:yawcontrol with the error wrapped to (-pi, pi] (DESIGN pitfall 2).
+
+All inputs are what agent i has: its own estimates and its neighbours' broadcast phases.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from .visibility import wrap_angle
+
+__all__ = ["ControlParams", "default_control_params", "oscillator_gains", "oscillator_step", "rotation",
+           "desired_states", "saturate", "formation_control", "yaw_control", "bearing_phase"]
+
+
+class ControlParams(NamedTuple):
+    """Gains of the formation and yaw controllers (arrays: sweepable and differentiable).
+
+    rho: circle radius (m); period: seconds a revolution (Delta_theta = 2 pi dt / period);
+    g: oscillator coupling G_l for l <= floor(N/2); kp, kv: PD gains of u1; k_rho: radius
+    gain of u2; u1_max, u2_max: saturation bounds U1, U2 (m/s^2); k_psi: yaw gain (per step).
+    """
+
+    rho: float | np.ndarray = 3.0
+    period: float | np.ndarray = 30.0
+    g: float | np.ndarray = 1.0
+    kp: float | np.ndarray = 0.6
+    kv: float | np.ndarray = 1.2
+    k_rho: float | np.ndarray = 0.3
+    u1_max: float | np.ndarray = 2.0
+    u2_max: float | np.ndarray = 1.0
+    k_psi: float | np.ndarray = 0.5
+
+
+def default_control_params(dtype=np.float64) -> ControlParams:
+    import jax
+
+    return jax.tree_util.tree_map(lambda v: np.asarray(v, dtype=dtype), ControlParams())
+
+
+def oscillator_gains(n_live, n_max: int, g):
+    """G (n_max,): g for harmonics 1 <= l <= floor(n_live / 2), else 0 (n_live may be traced)."""
+    l = jnp.arange(1, n_max + 1)
+    return jnp.where(l <= n_live // 2, g, 0.0)
+
+
+def oscillator_step(theta_i, theta_j, alive_j, n_live, params: ControlParams, dt: float):
+    """eq:oscillator for agent i.
+
+    Args:
+      theta_i: own phase; theta_j: (M,) neighbours' phases (as received or predicted);
+      alive_j: (M,) bool, neighbour counted as live; n_live: live agents including i.
+    """
+    n_max = theta_j.shape[0] + 1
+    G = oscillator_gains(n_live, n_max, params.g)
+    l = jnp.arange(1, n_max + 1, dtype=jnp.result_type(theta_i))
+    d = theta_i - theta_j  # (M,)
+    terms = (G / (l * n_live))[None, :] * jnp.sin(l[None, :] * d[:, None])  # (M, L)
+    coupling = jnp.sum(jnp.where(alive_j[:, None], terms, 0.0))
+    dtheta = 2.0 * jnp.pi * dt / params.period
+    return wrap_angle(theta_i + dtheta + dt * coupling)
+
+
+def rotation(a):
+    c, s = jnp.cos(a), jnp.sin(a)
+    return jnp.stack([jnp.stack([c, -s]), jnp.stack([s, c])])
+
+
+def desired_states(theta, params: ControlParams, dt: float):
+    """p*_i0, v*_i0 for phases theta (...,) (eq:desired_pos_i0, with p*_i0 in v*: pitfall 7)."""
+    p = params.rho * jnp.stack([jnp.cos(theta), jnp.sin(theta)], axis=-1)
+    dtheta = 2.0 * jnp.pi * dt / params.period
+    Rm = rotation(dtheta) - jnp.eye(2, dtype=p.dtype)
+    v = p @ Rm.T / dt
+    return p, v
+
+
+def saturate(U, u):
+    """s(U, u) = min(U, ||u||) / ||u|| u, with s(U, 0) = 0 (safe gradient at 0)."""
+    n2 = jnp.sum(u * u, axis=-1, keepdims=True)
+    pos = n2 > 0
+    n = jnp.sqrt(jnp.where(pos, n2, 1.0))
+    return jnp.where(pos, jnp.minimum(U, n) / n * u, 0.0)
+
+
+def formation_control(theta_i, theta_j, alive_j, p_i0, v_i0, p_ij, v_ij, params: ControlParams, dt: float):
+    """eq:formationtrackingcontrol for agent i.
+
+    Args:
+      theta_i, theta_j (M,), alive_j (M,): own and neighbours' phases, neighbours counted as live.
+      p_i0, v_i0: the DKF's estimate of the relative state to the target (2,), (2,).
+      p_ij, v_ij: (M, 2) the relative filters' estimates to each neighbour.
+    Returns:
+      (u (2,), u1 (2,) before saturation, u2 (2,) before saturation).
+    """
+    ps_i, vs_i = desired_states(theta_i, params, dt)
+    ps_j, vs_j = desired_states(theta_j, params, dt)
+    w = alive_j.astype(p_i0.dtype)[:, None]
+    e_p = (p_i0 - ps_i) + jnp.sum(w * (p_ij - (ps_i[None] - ps_j)), 0)
+    e_v = (v_i0 - vs_i) + jnp.sum(w * (v_ij - (vs_i[None] - vs_j)), 0)
+    u1 = -params.kp * e_p - params.kv * e_v
+    r = jnp.sqrt(jnp.sum(p_i0 * p_i0))
+    u2 = -params.k_rho * (r - params.rho) * p_i0
+    dtheta = 2.0 * jnp.pi * dt / params.period
+    ff = (rotation(dtheta) - jnp.eye(2, dtype=p_i0.dtype)) @ vs_i / dt
+    u = saturate(params.u1_max, u1) + saturate(params.u2_max, u2) + ff
+    return u, u1, u2
+
+
+def bearing_phase(p_i0):
+    """theta_i = atan2 of p_i0 = p_i - p_0: the agent's angle about the target (initial phase)."""
+    return jnp.arctan2(p_i0[..., 1], p_i0[..., 0])
+
+
+def yaw_control(psi, p_i0, params: ControlParams):
+    """eq:yawcontrol: u_psi = -K_psi wrap(psi - psihat), psihat = atan2(-p_y, -p_x); returns (u_psi, psihat)."""
+    psihat = jnp.arctan2(-p_i0[..., 1], -p_i0[..., 0])
+    return -params.k_psi * wrap_angle(psi - psihat), psihat

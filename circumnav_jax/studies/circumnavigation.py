@@ -1,0 +1,240 @@
+"""Study ``circumnavigation``: the closed loop with a walking target and a failure (paper Sec. V-C, Fig. 8).
+
+Three quadrotors circumnavigate a target that walks at 0.5 m/s from right to left along a
+piecewise-linear path past occluders (circles: trees, posts); radius 3 m (DESIGN.md,
+outdoors), 30 s a revolution. At t2 = 60 s one quadrotor fails (stops sending and leaves
+the formation's plane); the other two detect it by a 1 s message timeout, re-derive N and G
+and must end on opposite sides. Every agent runs the loop of
+:mod:`circumnav_jax.closed_loop` on its own sensors and its neighbours' messages.
+
+One compiled function of 8 agent slots serves every run (absent slots have fail_time <= 0):
+the main scenario, the same without a failure, and N = 2..8 without a failure.
+
+Metrics (truth side, live quadrotors, 95 % CIs over trials):
+* radius error RMS: ||p_i - p_0|| - rho over steps after 30 s of formation;
+* spacing error: per step, the largest |gap - 360/N| between angularly adjacent live
+  quadrotors about the target (deg); reported as its mean over the steady steps (after 30 s,
+  excluding the 30 s after the failure);
+* re-formation time: seconds after the failure until the spacing error stays below 10 deg
+  for at least 10 s;
+* target-estimate RMSE: ||phat_i0 - p_i0|| after 30 s;
+* minimum inter-agent distance (all steps, live pairs); control effort: mean ||u||^2;
+* success: re-formed within 30 s of the failure (or, without a failure, spacing error below
+  10 deg for the last 10 s), minimum separation above 0.5 m, radius RMS below 0.35 m and
+  target RMSE below 0.5 m in that trial.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import metrics, visibility
+from ..closed_loop import ClosedLoopParams, TargetPath, default_closed_loop_params, simulate_closed_loop
+from ..event_triggered_dkf import ci_dkf, event_triggered_dkf
+from ..montecarlo import compile_trials, run_trials
+from ..scenario import Params, Scenario, default_params, validate
+
+__all__ = ["StudyConfig", "default_scenario", "scenario_params", "trial", "run", "main_summary"]
+
+N_SLOTS = 8
+T_FAIL = 60.0
+STEADY_S = 30.0
+REFORM_TOL_DEG = 10.0
+HOLD_S = 10.0
+WAYPOINTS = np.array([[25.0, 0.0], [8.0, 4.0], [-8.0, -4.0], [-25.0, 0.0]])
+OCCLUDERS = np.array([[15.0, 3.5, 0.6], [3.0, 1.0, 0.5], [-4.0, -4.5, 0.7], [-14.0, -1.0, 0.5]])
+DKF = {"event_dkf": event_triggered_dkf, "ci_dkf": ci_dkf}
+
+
+class StudyConfig(NamedTuple):
+    trials: int = 200
+    seed: int = 0
+    per_n_trials: int = 20
+    dkf: str = "ci_dkf"
+    chunk_size: int | None = None
+    progress: bool | None = None
+
+
+def default_scenario() -> Scenario:
+    return Scenario(n_agents=N_SLOTS, n_steps=1200, dt=0.1, burn_in_s=STEADY_S, record_every=5)
+
+
+def scenario_params(n_present: int, fail_slot: int | None, params: Params, dtype=np.float64) -> ClosedLoopParams:
+    """n_present quadrotors spread over half a circle, the walking target, the occluders,
+    slot ``fail_slot`` failing at T_FAIL (None: no failure)."""
+    cl = default_closed_loop_params(N_SLOTS, 0.1, dtype, accel_sigma=float(params.noise.accel_sigma))
+    fail = np.full(N_SLOTS, -1.0)
+    fail[:n_present] = np.inf
+    if fail_slot is not None:
+        fail[fail_slot] = T_FAIL
+    ang = np.full(N_SLOTS, 0.0)
+    ang[:n_present] = np.linspace(-np.pi / 2, np.pi / 2, n_present) if n_present > 1 else 0.0
+    return cl._replace(
+        path=TargetPath(waypoints=WAYPOINTS.astype(dtype), speed=np.asarray(0.5, dtype),
+                        jitter=np.asarray(0.05, dtype), kp=np.asarray(1.0, dtype), kv=np.asarray(2.0, dtype)),
+        occluders=visibility.Occluders(circles=OCCLUDERS.astype(dtype), boxes=np.zeros((0, 5), dtype)),
+        fail_time=fail.astype(dtype), init_angle=(ang + np.pi).astype(dtype))
+
+
+def _spacing_error_deg(rel, live):
+    """Largest |gap - 360/N| (deg) between angularly adjacent live agents (rel: (N, 2))."""
+    ang = jnp.where(live, jnp.mod(jnp.arctan2(rel[:, 1], rel[:, 0]), 2 * jnp.pi), jnp.inf)
+    a = jnp.sort(ang)
+    n = jnp.sum(live)
+    idx = jnp.arange(a.shape[0])
+    nxt = jnp.where(idx + 1 < n, jnp.roll(a, -1), a[0] + 2 * jnp.pi)
+    gaps = jnp.where(idx < n, nxt - a, 2 * jnp.pi / jnp.maximum(n, 1))
+    return jnp.degrees(jnp.max(jnp.abs(gaps - 2 * jnp.pi / jnp.maximum(n, 1))))
+
+
+def trial(key, params: Params, cl: ClosedLoopParams, scenario: Scenario, dkf_name: str):
+    rec = simulate_closed_loop(key, scenario, params, cl, dkf_filter=DKF[dkf_name](scenario.dt))
+    dt, T = scenario.dt, scenario.n_steps
+    dtype = rec.x_quads.dtype
+    t = (jnp.arange(T) + 1) * dt
+    live = rec.alive
+    rel = rec.x_quads[..., :2] - rec.x_target[:, None, :2]
+    r_err = jnp.sqrt(jnp.sum(rel * rel, -1)) - cl.control.rho
+    spacing = jax.vmap(_spacing_error_deg)(rel, live)
+    t_fail = jnp.min(jnp.where(jnp.asarray(cl.fail_time) > 0, jnp.asarray(cl.fail_time), jnp.inf))
+    has_fail = jnp.isfinite(t_fail)
+    after = t >= STEADY_S
+    steady = after & ~(has_fail & (t >= t_fail) & (t < t_fail + STEADY_S))
+    w = (live & after[:, None]).astype(dtype)
+    est = jnp.sum((rec.p_i0_hat - rel) ** 2, -1)
+    nees = metrics.nees_2d(rec.p_i0_hat, rel, rec.P_i0)
+    # pairwise separation of live agents
+    dp = rec.x_quads[:, :, None, :2] - rec.x_quads[:, None, :, :2]
+    dist = jnp.sqrt(jnp.sum(dp * dp, -1))
+    pair_live = live[:, :, None] & live[:, None, :] & ~jnp.eye(live.shape[1], dtype=bool)[None]
+    min_sep = jnp.min(jnp.where(pair_live, dist, jnp.inf))
+    # re-formation: first time after the failure from which spacing < tol for HOLD_S
+    hold = int(round(HOLD_S / dt))
+    ok = (spacing < REFORM_TOL_DEG).astype(jnp.int32)
+    csum = jnp.concatenate([jnp.zeros(1, jnp.int32), jnp.cumsum(ok)])
+    end = jnp.minimum(jnp.arange(T) + hold, T)
+    holds = (csum[end] - csum[jnp.arange(T)]) == (end - jnp.arange(T))
+    holds = holds & (jnp.arange(T) + hold <= T)
+    cand = holds & (t > jnp.where(has_fail, t_fail, 0.0))
+    first = jnp.argmax(cand)
+    reform = jnp.where(jnp.any(cand), t[first] - jnp.where(has_fail, t_fail, 0.0), jnp.inf)
+    tail = t > (T * dt - HOLD_S)
+    u2 = jnp.sum(rec.u * rec.u, -1)
+    nw = jnp.maximum(jnp.sum(w), 1.0)
+    ws = (steady).astype(dtype)
+    out = dict(
+        radius_rms=jnp.sqrt(jnp.sum(r_err ** 2 * w) / nw),
+        spacing_mean=jnp.sum(spacing * ws) / jnp.maximum(jnp.sum(ws), 1.0),
+        spacing_p95_proxy=jnp.max(jnp.where(steady, spacing, 0.0)),
+        spacing_tail_max=jnp.max(jnp.where(tail, spacing, 0.0)),
+        reform=reform,
+        target_mse=jnp.sum(est * w) / nw,
+        target_nees=jnp.sum(nees * w) / nw,
+        min_sep=min_sep,
+        effort=jnp.sum(u2 * w) / nw,
+        u1_max=jnp.max(jnp.where(live, jnp.sqrt(jnp.sum(rec.u1 ** 2, -1)), 0.0)),
+        finite=jnp.all(jnp.isfinite(jnp.where(live[..., None], rec.p_i0_hat, 0.0))),
+        spacing_t=spacing[scenario.record_every - 1::scenario.record_every].astype(jnp.float32),
+        radius_t=jnp.sqrt(jnp.sum(jnp.where(live, r_err ** 2, 0.0), -1) / jnp.maximum(jnp.sum(live, -1), 1))[
+            scenario.record_every - 1::scenario.record_every].astype(jnp.float32),
+        est_t=jnp.sqrt(jnp.sum(jnp.where(live, est, 0.0), -1) / jnp.maximum(jnp.sum(live, -1), 1))[
+            scenario.record_every - 1::scenario.record_every].astype(jnp.float32),
+        xy_t=rec.x_quads[scenario.record_every - 1::scenario.record_every, :, :2].astype(jnp.float32),
+        target_t=rec.x_target[scenario.record_every - 1::scenario.record_every, :2].astype(jnp.float32),
+        alive_t=live[scenario.record_every - 1::scenario.record_every],
+    )
+    return out
+
+
+def _summary(res: dict, has_failure: bool) -> dict:
+    radius = metrics.rmse_ci(res["radius_rms"] ** 2)
+    target = metrics.rmse_ci(res["target_mse"])
+    spacing = metrics.mean_ci(res["spacing_mean"])
+    reform = res["reform"]
+    fin = np.isfinite(reform)
+    success = ((reform <= STEADY_S) if has_failure else (res["spacing_tail_max"] < REFORM_TOL_DEG)) \
+        & (res["min_sep"] > 0.5) & (res["radius_rms"] < 0.35) & (np.sqrt(res["target_mse"]) < 0.5) & res["finite"]
+    n = len(reform)
+    p = success.mean()
+    se = np.sqrt(max(p * (1 - p), 1e-12) / n)
+    return {
+        "trials": int(n),
+        "radius_rms": float(radius[0]), "radius_rms_ci": [float(radius[1]), float(radius[2])],
+        "spacing_err_deg": float(spacing[0]), "spacing_err_deg_ci": [float(spacing[1]), float(spacing[2])],
+        "spacing_tail_max_deg_median": float(np.median(res["spacing_tail_max"])),
+        "reform_seconds": float(np.median(reform[fin])) if fin.any() else float("inf"),
+        "reform_seconds_p95": float(np.percentile(reform[fin], 95)) if fin.any() else float("inf"),
+        "reform_within_30s_share": float(np.mean(reform <= STEADY_S)),
+        "target_rmse": float(target[0]), "target_rmse_ci": [float(target[1]), float(target[2])],
+        "target_anees": float(np.mean(res["target_nees"])),
+        "min_separation": float(np.min(res["min_sep"])),
+        "min_separation_median": float(np.median(res["min_sep"])),
+        "control_effort": float(np.mean(res["effort"])),
+        "u1_max": float(np.max(res["u1_max"])),
+        "success_rate": float(p), "success_rate_ci": [float(max(0.0, p - 1.96 * se)), float(min(1.0, p + 1.96 * se))],
+    }
+
+
+def run(config: StudyConfig = StudyConfig(), out_dir: str | None = None, scenario: Scenario | None = None,
+        params: Params | None = None, figures: bool = True) -> dict:
+    t0 = time.perf_counter()
+    scenario = scenario or default_scenario()
+    params = params or default_params()
+    validate(scenario, params)
+    if config.dkf not in DKF:
+        raise ValueError(f"unknown target filter {config.dkf!r}; choose from {list(DKF)}")
+    key = jax.random.PRNGKey(config.seed)
+    dtype = np.asarray(params.traj.radius).dtype
+
+    def trial_fn(k, p, c):
+        return trial(k, p, c, scenario, config.dkf)
+
+    chunk = config.chunk_size or max(2, min(50, config.trials) // 2 * 2)
+    compiled = compile_trials(trial_fn, 2, chunk)
+    runs, raw = {}, {}
+    for i, (name, n_present, fail_slot) in enumerate((("failure", 3, 1), ("no_failure", 3, None))):
+        cl = scenario_params(n_present, fail_slot, params, dtype)
+        res = run_trials(trial_fn, jax.random.fold_in(key, i), config.trials, params, cl, compiled=compiled,
+                         desc=f"circumnavigation/{name}", progress=config.progress)
+        runs[name] = _summary(res, fail_slot is not None)
+        raw[name] = res
+    per_n = {}
+    for n_present in range(2, N_SLOTS + 1):
+        cl = scenario_params(n_present, None, params, dtype)
+        res = run_trials(trial_fn, jax.random.fold_in(key, 100 + n_present), config.per_n_trials, params, cl,
+                         compiled=compiled, desc=f"circumnavigation/N={n_present}", progress=config.progress)
+        per_n[str(n_present)] = _summary(res, False)
+        raw[f"n{n_present}"] = res
+    seconds = time.perf_counter() - t0
+    f = runs["failure"]
+    summary = {
+        "study": "circumnavigation", "trials": int(config.trials), "seed": int(config.seed),
+        "dtype": str(dtype), "target_filter": config.dkf,
+        "control": {k: float(v) for k, v in scenario_params(3, 1, params, dtype).control._asdict().items()},
+        **{k: f[k] for k in ("radius_rms", "spacing_err_deg", "reform_seconds", "target_rmse", "min_separation",
+                             "success_rate", "control_effort")},
+        "failure": f, "no_failure": runs["no_failure"], "per_n": per_n,
+        "seconds": seconds,
+    }
+    if out_dir is not None:
+        os.makedirs(out_dir, exist_ok=True)
+        if figures:
+            from . import circumnavigation_report as rep
+
+            summary["figures"] = rep.write_figures(out_dir, raw, scenario)
+            rep.write_report(out_dir, summary)
+        summary["seconds_total"] = time.perf_counter() - t0
+        with open(os.path.join(out_dir, "results.json"), "w") as fh:
+            json.dump(summary, fh, indent=2)
+    return summary
+
+
+def main_summary(summary: dict) -> dict:
+    return {k: v for k, v in summary.items() if k != "figures"}
