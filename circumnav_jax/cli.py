@@ -2,6 +2,7 @@
 
   circumnav study relative-localization --trials M --seed S --out DIR [--json]
   circumnav study dkf-occlusion --trials M --seed S --out DIR [--json]
+  circumnav study circumnavigation --trials M --seed S --out DIR [--json]
   circumnav reproduce [--quick] [--out DIR] [--json]
   circumnav bench [--json] [--trials N] [--steps T]
 
@@ -18,7 +19,9 @@ import os
 import sys
 import time
 
-STUDIES = ("relative-localization", "dkf-occlusion")
+STUDIES = ("relative-localization", "dkf-occlusion", "circumnavigation")
+REPRODUCE_TRIALS = {"relative-localization": (1000, 100), "dkf-occlusion": (1000, 100), "circumnavigation": (200, 20)}
+"""Trials per study in ``circumnav reproduce`` (full, --quick)."""
 
 
 def _setup(float32: bool = False) -> None:
@@ -57,6 +60,14 @@ def _study(name: str, trials: int, seed: int, out: str | None, quick: bool = Fal
                              sensitivity_trials=20 if quick else 100)
         params = default_params(np.float32 if float32 else np.float64)
         return dk.main_summary(dk.run(cfg, out_dir=out, params=params))
+    if name == "circumnavigation":
+        from .scenario import default_params
+        from .studies import circumnavigation as cn
+
+        cfg = cn.StudyConfig(trials=trials, seed=seed, chunk_size=chunk_size,
+                             per_n_trials=4 if quick else 24, progress=False if quiet else None)
+        params = default_params(np.float32 if float32 else np.float64)
+        return cn.main_summary(cn.run(cfg, out_dir=out, params=params))
     raise ValueError(f"unknown study {name!r}; available: {', '.join(STUDIES)}")
 
 
@@ -85,6 +96,12 @@ def _print_human(name, s, out):
         d = s["visible_diff_event_minus_always"]
         print(f"event - always-fuse DKF, visible: {d['mean']:+.4f} m [{d['ci'][0]:+.4f}, {d['ci'][1]:+.4f}]; "
               f"indirect share {100 * s['indirect_share']:.1f} %; ANEES bounds [{s['anees_bounds'][0]:.2f}, {s['anees_bounds'][1]:.2f}]")
+    if "radius_rms" in s:
+        print(f"failure run: radius RMS {s['radius_rms']:.3f} m, spacing error {s['spacing_err_deg']:.1f} deg, "
+              f"re-formed in {s['reform_seconds']:.1f} s (median), target RMSE {s['target_rmse']:.3f} m, "
+              f"min separation {s['min_separation']:.2f} m, success {100 * s['success_rate']:.1f} %")
+        for n, v in s["per_n"].items():
+            print(f"  N = {n}: spacing error {v['spacing_err_deg']:.1f} deg, radius RMS {v['radius_rms']:.3f} m")
     if out:
         print(f"report: {os.path.join(out, 'report.md')}")
 
@@ -94,10 +111,10 @@ def cmd_reproduce(args) -> int:
     t0 = time.perf_counter()
     out = args.out
     os.makedirs(out, exist_ok=True)
-    trials = 100 if args.quick else 1000
     results = {}
     for name in STUDIES:
         sub = os.path.join(out, name)
+        trials = REPRODUCE_TRIALS[name][1 if args.quick else 0]
         results[name] = _study(name, trials, args.seed, sub, quick=args.quick, float32=args.float32, quiet=args.json)
         if not args.json:
             _print_human(name, results[name], sub)

@@ -62,6 +62,21 @@ def test_reproduce_includes_dkf_occlusion(quick_run):
     assert dk["walking"]["rmse_occluded"]["local_kf"] == max(dk["walking"]["rmse_occluded"][m] for m in methods)
 
 
+def test_reproduce_includes_circumnavigation(quick_run):
+    out, summary = quick_run
+    cn = summary["studies"]["circumnavigation"]
+    for key in ("trials", "radius_rms", "spacing_err_deg", "reform_seconds", "target_rmse", "min_separation",
+                "success_rate", "per_n", "seconds"):
+        assert key in cn, key
+    assert cn["trials"] == 20 and set(cn["per_n"]) == {str(n) for n in range(2, 9)}
+    d = out / "circumnavigation"
+    for f in ("report.md", "results.json", "fig8_trajectories.png", "errors_vs_time.png", "spacing_vs_n.png"):
+        assert (d / f).stat().st_size > 0, f
+    # the three-to-two failure: the measured 200-trial values are 0.17 m radius RMS, 4.1 m minimum
+    # separation, every trial re-formed within 30 s; at 20 trials assert with wide margins
+    assert cn["radius_rms"] < 0.35 and cn["min_separation"] > 0.5 and cn["failure"]["reform_within_30s_share"] >= 0.9
+
+
 def test_quick_run_shows_the_kf_shrinkage(quick_run):
     # 100 trials: the classical KF's steady radial bias CI lies below zero (inside the circle)
     rl = json.loads((quick_run[0] / "relative-localization" / "results.json").read_text())

@@ -7,8 +7,8 @@ the formation's plane); the other two detect it by a 1 s message timeout, re-der
 and must end on opposite sides. Every agent runs the loop of
 :mod:`circumnav_jax.closed_loop` on its own sensors and its neighbours' messages.
 
-One compiled function of 8 agent slots serves every run (absent slots have fail_time <= 0):
-the main scenario, the same without a failure, and N = 2..8 without a failure.
+Two compiled functions: 3 agent slots for the main scenario and the same without a failure,
+8 slots for N = 2..8 without a failure (absent slots have fail_time <= 0).
 
 Metrics (truth side, live quadrotors, 95 % CIs over trials):
 * radius error RMS: ||p_i - p_0|| - rho over steps after 30 s of formation;
@@ -19,8 +19,8 @@ Metrics (truth side, live quadrotors, 95 % CIs over trials):
   for at least 10 s;
 * target-estimate RMSE: ||phat_i0 - p_i0|| after 30 s;
 * minimum inter-agent distance (all steps, live pairs); control effort: mean ||u||^2;
-* success: re-formed within 30 s of the failure (or, without a failure, spacing error below
-  10 deg for the last 10 s), minimum separation above 0.5 m, radius RMS below 0.35 m and
+* success: formed (spacing error below 10 deg for 10 s) within 30 s of the failure (without a
+  failure: of the start), minimum separation above 0.5 m, radius RMS below 0.35 m and
   target RMSE below 0.5 m in that trial.
 """
 
@@ -56,25 +56,26 @@ DKF = {"event_dkf": event_triggered_dkf, "ci_dkf": ci_dkf}
 class StudyConfig(NamedTuple):
     trials: int = 200
     seed: int = 0
-    per_n_trials: int = 20
+    per_n_trials: int = 24
     dkf: str = "ci_dkf"
     chunk_size: int | None = None
     progress: bool | None = None
 
 
-def default_scenario() -> Scenario:
-    return Scenario(n_agents=N_SLOTS, n_steps=1200, dt=0.1, burn_in_s=STEADY_S, record_every=5)
+def default_scenario(n_slots: int = N_SLOTS) -> Scenario:
+    return Scenario(n_agents=n_slots, n_steps=1200, dt=0.1, burn_in_s=STEADY_S, record_every=5)
 
 
-def scenario_params(n_present: int, fail_slot: int | None, params: Params, dtype=np.float64) -> ClosedLoopParams:
+def scenario_params(n_present: int, fail_slot: int | None, params: Params, dtype=np.float64,
+                    n_slots: int = N_SLOTS) -> ClosedLoopParams:
     """n_present quadrotors spread over half a circle, the walking target, the occluders,
     slot ``fail_slot`` failing at T_FAIL (None: no failure)."""
-    cl = default_closed_loop_params(N_SLOTS, 0.1, dtype, accel_sigma=float(params.noise.accel_sigma))
-    fail = np.full(N_SLOTS, -1.0)
+    cl = default_closed_loop_params(n_slots, 0.1, dtype, accel_sigma=float(params.noise.accel_sigma))
+    fail = np.full(n_slots, -1.0)
     fail[:n_present] = np.inf
     if fail_slot is not None:
         fail[fail_slot] = T_FAIL
-    ang = np.full(N_SLOTS, 0.0)
+    ang = np.full(n_slots, 0.0)
     ang[:n_present] = np.linspace(-np.pi / 2, np.pi / 2, n_present) if n_present > 1 else 0.0
     return cl._replace(
         path=TargetPath(waypoints=WAYPOINTS.astype(dtype), speed=np.asarray(0.5, dtype),
@@ -159,8 +160,7 @@ def _summary(res: dict, has_failure: bool) -> dict:
     spacing = metrics.mean_ci(res["spacing_mean"])
     reform = res["reform"]
     fin = np.isfinite(reform)
-    success = ((reform <= STEADY_S) if has_failure else (res["spacing_tail_max"] < REFORM_TOL_DEG)) \
-        & (res["min_sep"] > 0.5) & (res["radius_rms"] < 0.35) & (np.sqrt(res["target_mse"]) < 0.5) & res["finite"]
+    success = (reform <= STEADY_S) & (res["min_sep"] > 0.5) & (res["radius_rms"] < 0.35) & (np.sqrt(res["target_mse"]) < 0.5) & res["finite"]
     n = len(reform)
     p = success.mean()
     se = np.sqrt(max(p * (1 - p), 1e-12) / n)
@@ -185,39 +185,46 @@ def _summary(res: dict, has_failure: bool) -> dict:
 def run(config: StudyConfig = StudyConfig(), out_dir: str | None = None, scenario: Scenario | None = None,
         params: Params | None = None, figures: bool = True) -> dict:
     t0 = time.perf_counter()
-    scenario = scenario or default_scenario()
     params = params or default_params()
-    validate(scenario, params)
+    validate(scenario or default_scenario(3), params)
     if config.dkf not in DKF:
         raise ValueError(f"unknown target filter {config.dkf!r}; choose from {list(DKF)}")
     key = jax.random.PRNGKey(config.seed)
     dtype = np.asarray(params.traj.radius).dtype
 
-    def trial_fn(k, p, c):
-        return trial(k, p, c, scenario, config.dkf)
+    chunk = config.chunk_size or max(2, -(-min(config.per_n_trials, config.trials) // 2) * 2)
+    sc3 = scenario if scenario is not None and scenario.n_agents == 3 else default_scenario(3)
+    sc8 = default_scenario(N_SLOTS)
 
-    chunk = config.chunk_size or max(2, min(50, config.trials) // 2 * 2)
-    compiled = compile_trials(trial_fn, 2, chunk)
+    def trial3(k, p, c):
+        return trial(k, p, c, sc3, config.dkf)
+
+    def trial8(k, p, c):
+        return trial(k, p, c, sc8, config.dkf)
+
     runs, raw = {}, {}
-    for i, (name, n_present, fail_slot) in enumerate((("failure", 3, 1), ("no_failure", 3, None))):
-        cl = scenario_params(n_present, fail_slot, params, dtype)
-        res = run_trials(trial_fn, jax.random.fold_in(key, i), config.trials, params, cl, compiled=compiled,
+    compiled = compile_trials(trial3, 2, chunk)
+    for i, (name, fail_slot) in enumerate((("failure", 1), ("no_failure", None))):
+        cl = scenario_params(3, fail_slot, params, dtype, n_slots=3)
+        res = run_trials(trial3, jax.random.fold_in(key, i), config.trials, params, cl, compiled=compiled,
                          desc=f"circumnavigation/{name}", progress=config.progress)
         runs[name] = _summary(res, fail_slot is not None)
         raw[name] = res
     per_n = {}
-    for n_present in range(2, N_SLOTS + 1):
-        cl = scenario_params(n_present, None, params, dtype)
-        res = run_trials(trial_fn, jax.random.fold_in(key, 100 + n_present), config.per_n_trials, params, cl,
-                         compiled=compiled, desc=f"circumnavigation/N={n_present}", progress=config.progress)
-        per_n[str(n_present)] = _summary(res, False)
-        raw[f"n{n_present}"] = res
+    if config.per_n_trials > 0:
+        compiled8 = compile_trials(trial8, 2, chunk)
+        for n_present in range(2, N_SLOTS + 1):
+            cl = scenario_params(n_present, None, params, dtype)
+            res = run_trials(trial8, jax.random.fold_in(key, 100 + n_present), config.per_n_trials, params, cl,
+                             compiled=compiled8, desc=f"circumnavigation/N={n_present}", progress=config.progress)
+            per_n[str(n_present)] = _summary(res, False)
+            raw[f"n{n_present}"] = res
     seconds = time.perf_counter() - t0
     f = runs["failure"]
     summary = {
         "study": "circumnavigation", "trials": int(config.trials), "seed": int(config.seed),
         "dtype": str(dtype), "target_filter": config.dkf,
-        "control": {k: float(v) for k, v in scenario_params(3, 1, params, dtype).control._asdict().items()},
+        "control": {k: float(v) for k, v in scenario_params(3, 1, params, dtype, 3).control._asdict().items()},
         **{k: f[k] for k in ("radius_rms", "spacing_err_deg", "reform_seconds", "target_rmse", "min_separation",
                              "success_rate", "control_effort")},
         "failure": f, "no_failure": runs["no_failure"], "per_n": per_n,
@@ -228,7 +235,7 @@ def run(config: StudyConfig = StudyConfig(), out_dir: str | None = None, scenari
         if figures:
             from . import circumnavigation_report as rep
 
-            summary["figures"] = rep.write_figures(out_dir, raw, scenario)
+            summary["figures"] = rep.write_figures(out_dir, raw, sc3)
             rep.write_report(out_dir, summary)
         summary["seconds_total"] = time.perf_counter() - t0
         with open(os.path.join(out_dir, "results.json"), "w") as fh:
