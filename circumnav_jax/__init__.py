@@ -14,7 +14,7 @@ _SUBMODULES = (
     "scenario", "smallmat", "dynamics", "sensors", "uwb_preprocessing", "relative_kf", "rls",
     "relative_filters", "simulation", "montecarlo", "metrics", "numpy_reference", "bench", "cli",
     "stereo", "visibility", "event_triggered_dkf", "centralized_kf", "open_loop_simulation",
-    "cooperative_estimation",
+    "cooperative_estimation", "formation_control", "closed_loop", "numpy_reference_loop",
     "studies",
 )
 

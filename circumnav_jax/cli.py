@@ -40,7 +40,8 @@ def _print_json(obj) -> None:
 
 
 def _study(name: str, trials: int, seed: int, out: str | None, quick: bool = False,
-           chunk_size: int | None = None, float32: bool = False, quiet: bool = False) -> dict:
+           chunk_size: int | None = None, float32: bool = False, quiet: bool = False,
+           target_filter: str | None = None) -> dict:
     import numpy as np
 
     if name == "relative-localization":
@@ -64,7 +65,7 @@ def _study(name: str, trials: int, seed: int, out: str | None, quick: bool = Fal
         from .scenario import default_params
         from .studies import circumnavigation as cn
 
-        cfg = cn.StudyConfig(trials=trials, seed=seed, chunk_size=chunk_size,
+        cfg = cn.StudyConfig(trials=trials, seed=seed, chunk_size=chunk_size, dkf=target_filter or "ci_dkf",
                              per_n_trials=4 if quick else 24, progress=False if quiet else None)
         params = default_params(np.float32 if float32 else np.float64)
         return cn.main_summary(cn.run(cfg, out_dir=out, params=params))
@@ -74,7 +75,7 @@ def _study(name: str, trials: int, seed: int, out: str | None, quick: bool = Fal
 def cmd_study(args) -> int:
     _setup(args.float32)
     s = _study(args.name, args.trials, args.seed, args.out, chunk_size=args.chunk_size, float32=args.float32,
-               quiet=args.json)
+               quiet=args.json, target_filter=args.target_filter)
     if args.json:
         _print_json(s)
     else:
@@ -163,6 +164,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--chunk-size", type=_positive_int, default=None)
     s.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     s.add_argument("--float32", action="store_true", help="run in float32 (default float64)")
+    s.add_argument("--target-filter", choices=("ci_dkf", "event_dkf"), default=None,
+                   help="circumnavigation: the agents' target filter (default ci_dkf; event_dkf is the paper's literal update)")
     s.set_defaults(func=cmd_study)
 
     r = sub.add_parser("reproduce", help="run every study and write the reproduction report")

@@ -37,7 +37,7 @@ from .scenario import Params, Scenario
 
 __all__ = ["TargetPath", "CommParams", "ClosedLoopParams", "default_closed_loop_params", "waypoint_reference",
            "Message", "AgentState", "OwnMeasurements", "Inbox", "AgentCommand", "agent_predict", "agent_update",
-           "simulate_closed_loop", "LoopRecord"]
+           "LoopNoise", "draw_loop_noise", "simulate_closed_loop", "run_closed_loop", "LoopRecord"]
 
 
 class TargetPath(NamedTuple):
@@ -253,24 +253,31 @@ def _visible(p, psi, p0, occ, sp: StereoParams):
     return visibility.is_visible(p, psi, p0, occ, sp.fov, sp.max_range)
 
 
-def simulate_closed_loop(key, scenario: Scenario, params: Params, cl: ClosedLoopParams,
-                         rel_filter: RelativeFilter | None = None, dkf_filter: TargetFilter | None = None) -> LoopRecord:
-    """One closed-loop trial (unbatched; vmap over keys). Defaults: the paper's modified KF and
-    the consistent covariance-intersection variant of the event-triggered DKF (the paper's
-    literal update lags a moving target, see the dkf-occlusion study; pass
-    ``dkf_filter=event_triggered_dkf(dt)`` for it)."""
-    dtype = jnp.asarray(params.traj.radius).dtype
-    dt, T, R, N = scenario.dt, scenario.n_steps, scenario.uwb_ratio, scenario.n_agents
-    rel_filter = rel_filter or modified_kf(dt)
-    dkf_filter = dkf_filter or ci_dkf(dt)
-    n = params.noise
-    nbr = neighbour_table(N)
-    links, link_of = link_table(N)
-    L, M = links.shape[0], N - 1
-    present = jnp.asarray(cl.fail_time) > 0
-    timeout_steps = jnp.ceil(cl.comm.timeout_s / dt)
+class LoopNoise(NamedTuple):
+    """Every random number of a closed-loop trial, drawn up front (standard normals unless noted).
 
-    # randomness: one normal and one uniform draw for the whole trial
+    w (T, N, 2) quadrotor disturbance; w0 (T, 2) target jitter; gauss (T, L, R) UWB noise;
+    outlier (T, L, R) the NLOS-like additive error in m (0 where none); mu (T, N, 2) VIO;
+    stereo (T + 1, N, 2); rel0 (N, M, 2) initial relative-estimate error; loss (T, N, M)
+    uniforms for packet loss.
+    """
+
+    w: jnp.ndarray
+    w0: jnp.ndarray
+    gauss: jnp.ndarray
+    outlier: jnp.ndarray
+    mu: jnp.ndarray
+    stereo: jnp.ndarray
+    rel0: jnp.ndarray
+    loss: jnp.ndarray
+
+
+def draw_loop_noise(key, scenario: Scenario, params: Params) -> LoopNoise:
+    """One normal and two uniform draws for the whole trial, sliced by use."""
+    dtype = jnp.asarray(params.traj.radius).dtype
+    T, R, N = scenario.n_steps, scenario.uwb_ratio, scenario.n_agents
+    L, M = N * (N - 1) // 2, N - 1
+    n = params.noise
     shapes = {"w": (T, N, 2), "w0": (T, 2), "gauss": (T, L, R), "mu": (T, N, 2), "stereo": (T + 1, N, 2),
               "rel0": (N, M, 2)}
     sizes = [int(np.prod(v)) for v in shapes.values()]
@@ -281,6 +288,35 @@ def simulate_closed_loop(key, scenario: Scenario, params: Params, cl: ClosedLoop
     unif_loss = jax.random.uniform(jax.random.fold_in(ku, 1), (T, N, M), dtype)
     outlier = jnp.where(unif_uwb[0] < n.uwb_outlier_prob,
                         n.uwb_outlier_low + (n.uwb_outlier_high - n.uwb_outlier_low) * unif_uwb[1], 0.0)
+    return LoopNoise(w=z["w"], w0=z["w0"], gauss=z["gauss"], outlier=outlier, mu=z["mu"], stereo=z["stereo"],
+                     rel0=z["rel0"], loss=unif_loss)
+
+
+def simulate_closed_loop(key, scenario: Scenario, params: Params, cl: ClosedLoopParams,
+                         rel_filter: RelativeFilter | None = None, dkf_filter: TargetFilter | None = None) -> LoopRecord:
+    """One closed-loop trial (unbatched; vmap over keys). Defaults: the paper's modified KF and
+    the consistent covariance-intersection variant of the event-triggered DKF (the paper's
+    literal update lags a moving target, see the dkf-occlusion study; pass
+    ``dkf_filter=event_triggered_dkf(dt)`` for it)."""
+    return run_closed_loop(draw_loop_noise(key, scenario, params), scenario, params, cl, rel_filter, dkf_filter)
+
+
+def run_closed_loop(noise: LoopNoise, scenario: Scenario, params: Params, cl: ClosedLoopParams,
+                    rel_filter: RelativeFilter | None = None, dkf_filter: TargetFilter | None = None) -> LoopRecord:
+    """The loop of :func:`simulate_closed_loop` on given random numbers."""
+    dtype = jnp.asarray(params.traj.radius).dtype
+    dt, T, R, N = scenario.dt, scenario.n_steps, scenario.uwb_ratio, scenario.n_agents
+    rel_filter = rel_filter or modified_kf(dt)
+    dkf_filter = dkf_filter or ci_dkf(dt)
+    n = params.noise
+    nbr = neighbour_table(N)
+    links, link_of = link_table(N)
+    L, M = links.shape[0], N - 1
+    present = jnp.asarray(cl.fail_time) > 0
+    timeout_steps = jnp.ceil(cl.comm.timeout_s / dt)
+    z = {"stereo": noise.stereo, "rel0": noise.rel0, "w": noise.w, "w0": noise.w0, "gauss": noise.gauss,
+         "mu": noise.mu}
+    outlier, unif_loss = noise.outlier, noise.loss
     loss = jnp.broadcast_to(jnp.asarray(cl.comm.loss, dtype), (N, N))
     hear = (jnp.asarray(cl.comm.adjacency) > 0)[jnp.arange(N)[:, None], nbr]  # (N, M)
     loss_nb = loss[jnp.arange(N)[:, None], nbr]

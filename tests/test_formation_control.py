@@ -169,3 +169,23 @@ def test_total_loss_on_one_link_degrades_but_does_not_break(loop_runs):
     assert np.sqrt(np.mean((r[200:] - 3.0) ** 2)) < 0.5
     d = np.linalg.norm(np.asarray(rec.x_quads)[:, :, None, :2] - np.asarray(rec.x_quads)[:, None, :, :2], axis=-1)
     assert np.min(d[:, [0, 0, 1], [1, 2, 2]]) > 0.5
+
+
+def test_closed_loop_matches_the_numpy_oracle():
+    """JAX loop vs circumnav_jax.numpy_reference_loop on the same random numbers: 3
+    quadrotors, a walking target, an occluder, 30 % packet loss, one failure at 1.5 s;
+    40 steps (4 s), float64, 1e-9."""
+    from circumnav_jax import numpy_reference_loop as nrl
+
+    sc = Scenario(n_agents=3, n_steps=40, dt=DT, burn_in_s=1.0)
+    params = default_params()
+    c = cl.default_closed_loop_params(3)
+    c = c._replace(path=c.path._replace(waypoints=np.array([[0.0, 0.0], [-10.0, 2.0]]), speed=np.asarray(0.5)),
+                   comm=c.comm._replace(loss=np.asarray(0.3)), fail_time=np.array([np.inf, 1.5, np.inf]),
+                   occluders=c.occluders._replace(circles=np.array([[1.5, 0.0, 0.4], [-1.0, 1.5, 0.5]])))
+    noise = cl.draw_loop_noise(jax.random.PRNGKey(4), sc, params)
+    rec = jax.jit(lambda nz: cl.run_closed_loop(nz, sc, params, c))(noise)
+    ref = nrl.closed_loop_numpy(jax.tree_util.tree_map(np.asarray, noise), sc, params, c)
+    assert np.any(~np.asarray(rec.visible)) and not np.all(np.asarray(rec.alive))  # the branches are exercised
+    for k in ("x_quads", "x_target", "u", "theta", "p_i0_hat"):
+        np.testing.assert_allclose(np.asarray(getattr(rec, k)), ref[k], rtol=1e-9, atol=1e-9, err_msg=k)
