@@ -150,6 +150,29 @@ def write_report(out_dir, s) -> str:
     ]
     for n, v in s["per_n"].items():
         lines.append(f"| N = {n}: steady spacing error < 10 deg | {v['spacing_err_deg']:.1f} deg | {'yes' if v['spacing_err_deg'] < 10 else 'NO'} |")
+    lines += [
+        "",
+        "## Choices where the paper is silent",
+        "",
+        f"* Target filter: `{s['target_filter']}`. The default is the covariance-intersection variant of the "
+        "event-triggered DKF; the paper's literal update double-counts the neighbours' information and lags a "
+        "walking target (dkf-occlusion study). `--target-filter event_dkf` runs the loop with the literal one.",
+        "* Failure: the failed quadrotor stops sending, stops moving and leaves the formation's plane (it no longer "
+        "ranges, occludes or collides); the others drop it after 1 s without a message and re-derive N and G.",
+        "* Phases are relayed: each message carries the freshest phase the sender knows of every agent, so an agent "
+        "that loses its link to one neighbour still knows that neighbour's phase through another and does not claim "
+        "its slot (without the relay, total loss on one link made two quadrotors converge to the same point). A "
+        "neighbour whose own messages stopped leaves the control sum u1 (its relative filter only predicts).",
+        "* Initial relative estimates: the true relative position plus N(0, 0.3 m) per axis (\"initial positions "
+        "approximately known\", paper Sec. V-A), P0 = diag(0.09, 0.09, 1, 1); the DKF starts from the first stereo "
+        "measurement and the phases from each agent's own estimated bearing.",
+        "* Occluders block only the camera's line of sight (the quadrotors fly above them).",
+        "",
+        "The spikes in the errors-vs-time figure at about 37, 73 and 108 s are the path's corners and its end (the "
+        "target turns by about 50 deg or stops): no filter models the manoeuvre, so the target estimate and with it "
+        "the formation lag for a few seconds. The spikes between 15 and 50 s in the target-estimate error are "
+        "occlusions by the trees along the path.",
+    ]
     lines += ["", "## Figures", ""]
     for fig in s.get("figures", []):
         lines.append(f"![{fig}]({fig})")
