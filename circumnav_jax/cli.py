@@ -3,6 +3,7 @@
   circumnav study relative-localization --trials M --seed S --out DIR [--json]
   circumnav study dkf-occlusion --trials M --seed S --out DIR [--json]
   circumnav study circumnavigation --trials M --seed S --out DIR [--json]
+  circumnav sweep relative-localization --param a=0.01:0.5:20 --param vio_sigma=0.005,0.01 --trials M --out STORE [--json]
   circumnav reproduce [--quick] [--out DIR] [--json]
   circumnav bench [--json] [--trials N] [--steps T]
 
@@ -134,6 +135,28 @@ def cmd_reproduce(args) -> int:
     return 0
 
 
+def cmd_sweep(args) -> int:
+    _setup(args.float32)
+    import numpy as np
+
+    from . import sweep
+    from .scenario import default_params
+
+    grid = dict(sweep.parse_param(p) for p in args.param)
+    if len(grid) != len(args.param):
+        raise ValueError("each --param name may appear once")
+    spec = sweep.SweepSpec(args.study, grid, args.trials, args.seed, grid_rows=args.grid_rows,
+                           trial_chunk=args.trial_chunk)
+    params = default_params(np.float32 if args.float32 else np.float64)
+    r = sweep.run_sweep(spec, args.out, params=params, progress=False if args.json else None)
+    if args.json:
+        _print_json(r)
+    else:
+        print(f"sweep {args.study}: {r['blocks_done']}/{r['blocks']} blocks ({r['blocks_skipped']} already done) "
+              f"in {r['seconds']:.1f} s -> {r['store']}")
+    return 0
+
+
 def cmd_bench(args) -> int:
     _setup(args.float32)
     import numpy as np
@@ -175,6 +198,18 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--json", action="store_true")
     r.add_argument("--float32", action="store_true")
     r.set_defaults(func=cmd_reproduce)
+
+    w = sub.add_parser("sweep", help="a parameter grid x M trials into a resumable xarray/Zarr store")
+    w.add_argument("study", choices=("relative-localization",))
+    w.add_argument("--param", action="append", required=True, help="name=lo:hi:n or name=v1,v2,... (repeatable)")
+    w.add_argument("--trials", type=_positive_int, default=200)
+    w.add_argument("--seed", type=int, default=0)
+    w.add_argument("--out", required=True, help="the Zarr store (re-running resumes it)")
+    w.add_argument("--grid-rows", type=_positive_int, default=1, help="rows of the first parameter per block")
+    w.add_argument("--trial-chunk", type=_positive_int, default=100)
+    w.add_argument("--json", action="store_true")
+    w.add_argument("--float32", action="store_true")
+    w.set_defaults(func=cmd_sweep)
 
     b = sub.add_parser("bench", help="relative-filter throughput vs the numpy batched oracle")
     b.add_argument("--trials", type=_positive_int, default=8192)
