@@ -148,7 +148,19 @@ def cmd_sweep(args) -> int:
     spec = sweep.SweepSpec(args.study, grid, args.trials, args.seed, grid_rows=args.grid_rows,
                            trial_chunk=args.trial_chunk)
     params = default_params(np.float32 if args.float32 else np.float64)
-    r = sweep.run_sweep(spec, args.out, params=params, progress=False if args.json else None)
+    scheduler, cluster = args.scheduler, None
+    if args.dask_local:
+        from distributed import Client, LocalCluster
+
+        cluster = LocalCluster(n_workers=args.dask_local, threads_per_worker=1, processes=True,
+                               dashboard_address=None)
+        scheduler = Client(cluster)
+    try:
+        r = sweep.run_sweep(spec, args.out, params=params, progress=False if args.json else None, scheduler=scheduler)
+    finally:
+        if cluster is not None:
+            scheduler.close()
+            cluster.close()
     if args.json:
         _print_json(r)
     else:
@@ -207,6 +219,9 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--out", required=True, help="the Zarr store (re-running resumes it)")
     w.add_argument("--grid-rows", type=_positive_int, default=1, help="rows of the first parameter per block")
     w.add_argument("--trial-chunk", type=_positive_int, default=100)
+    w.add_argument("--scheduler", default=None, help="a Dask scheduler address tcp://HOST:PORT: blocks become tasks")
+    w.add_argument("--dask-local", type=_positive_int, default=None, metavar="N",
+                   help="start a local Dask cluster of N worker processes")
     w.add_argument("--json", action="store_true")
     w.add_argument("--float32", action="store_true")
     w.set_defaults(func=cmd_sweep)

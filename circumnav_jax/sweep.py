@@ -15,12 +15,16 @@ resumable xarray/Zarr store.
   skips finished blocks (an interrupted run loses at most the block in flight) and gives
   identical numbers; a different sweep in the same store is refused.
 
-Status (issue 5, first piece): the relative-localization study; the Dask backend, the other
-studies and the sweep studies/notebooks are still to come.
+Backends: this process, or a Dask distributed cluster (blocks become tasks, each worker
+compiles the block function once; this process is the only writer of the store).
+
+Status (issue 5, first pieces): the relative-localization study; the other studies, the
+sweep studies and the notebooks are still to come.
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -133,6 +137,41 @@ def _grid_params(base, grid: dict, rows: slice):
     return p, G
 
 
+@functools.lru_cache(maxsize=8)
+def _block_function(study: str, scenario):
+    """jit(vmap over grid points of vmap over trials) of the study's trial metrics (cached: one
+    compilation per study, scenario and block shape, also inside each Dask worker)."""
+    trial_fn, methods, metric_names = STUDIES[study](scenario)
+    per_point = jax.vmap(trial_fn, in_axes=(0, None))
+    return jax.jit(jax.vmap(per_point, in_axes=(None, 0))), methods, metric_names
+
+
+def compute_block(spec: SweepSpec, scenario, params, g: int, t: int) -> dict:
+    """Metrics of block (g, t): rows g*R .. of the first parameter (padded) x all other grid
+    values x trials t*C .. (padded); arrays (R, n2, ..., C, n_methods)."""
+    from .montecarlo import trial_keys
+
+    fn, methods, metric_names = _block_function(spec.study, scenario)
+    names = list(spec.grid)
+    shape = tuple(len(spec.grid[n]) for n in names)
+    rows = min(spec.grid_rows, shape[0])
+    tchunk = min(spec.trial_chunk, spec.trials)
+    r0, r1 = g * rows, min((g + 1) * rows, shape[0])
+    first = np.asarray(spec.grid[names[0]])
+    block_rows = np.concatenate([first[r0:r1], np.repeat(first[r1 - 1:r1], rows - (r1 - r0))])
+    pr, _ = _grid_params(params, {**spec.grid, names[0]: block_rows}, slice(None))
+    keys = trial_keys(jax.random.PRNGKey(spec.seed), t * tchunk, tchunk)
+    out = jax.device_get(fn(keys, pr))
+    return {m: np.asarray(out[m], np.float64).reshape((rows,) + shape[1:] + (tchunk, len(methods)))
+            for m in metric_names}
+
+
+def _dask_block(spec, scenario, params, g, t, x64: bool):
+    """A block as a Dask task: the worker process enables x64 like an entry point would."""
+    jax.config.update("jax_enable_x64", bool(x64))
+    return compute_block(spec, scenario, params, g, t)
+
+
 def open_sweep(path: str):
     """The store as an xarray Dataset (lazy)."""
     import xarray as xr
@@ -141,10 +180,12 @@ def open_sweep(path: str):
 
 
 def run_sweep(spec: SweepSpec, store: str, scenario=None, params=None, progress: bool | None = None,
-              max_blocks: int | None = None, on_block: Callable | None = None) -> dict:
+              max_blocks: int | None = None, on_block: Callable | None = None, scheduler=None) -> dict:
     """Run (or resume) a sweep into the Zarr store ``store``; returns a summary dict.
 
     max_blocks: stop after computing this many blocks (used to test interruption).
+    scheduler: None (this process), a ``distributed.Client`` or a scheduler address
+      ("tcp://HOST:PORT"): blocks become Dask tasks, this process writes the store.
     """
     import xarray as xr
 
@@ -164,7 +205,7 @@ def run_sweep(spec: SweepSpec, store: str, scenario=None, params=None, progress:
         for x in (np.min(v), np.max(v)):
             validate(scenario, set_param(params, n, np.asarray(x, np.asarray(params.filt.q).dtype)))
     t0 = time.perf_counter()
-    trial_fn, methods, metric_names = STUDIES[spec.study](scenario)
+    _, methods, metric_names = STUDIES[spec.study](scenario)
     names = list(spec.grid)
     shape = tuple(len(spec.grid[n]) for n in names)
     rows = min(spec.grid_rows, shape[0])
@@ -196,10 +237,9 @@ def run_sweep(spec: SweepSpec, store: str, scenario=None, params=None, progress:
         ds0.to_zarr(store, mode="w", encoding=enc, consolidated=False, zarr_format=2)
         done = np.zeros((n_gblocks, n_tblocks), bool)
 
-    key = jax.random.PRNGKey(spec.seed)
-    per_point = jax.vmap(trial_fn, in_axes=(0, None))  # over trials
-    block_fn = jax.jit(jax.vmap(per_point, in_axes=(None, 0)))  # over grid points
     todo = [(g, t) for g in range(n_gblocks) for t in range(n_tblocks) if not done[g, t]]
+    if max_blocks is not None:
+        todo = todo[:max_blocks]
     skipped = int(done.sum())
     bar = None
     if progress is None:
@@ -208,35 +248,43 @@ def run_sweep(spec: SweepSpec, store: str, scenario=None, params=None, progress:
         from tqdm import tqdm
 
         bar = tqdm(total=len(todo), desc=f"sweep {spec.study}", unit="block", file=sys.stderr)
-    computed = 0
-    from .montecarlo import trial_keys
+    x64 = np.asarray(params.filt.q).dtype == np.float64
 
-    for g, t in todo:
-        if max_blocks is not None and computed >= max_blocks:
-            break
+    def write(g, t, values):
         r0, r1 = g * rows, min((g + 1) * rows, shape[0])
-        first = np.asarray(spec.grid[names[0]])
-        block_rows = np.concatenate([first[r0:r1], np.repeat(first[r1 - 1:r1], rows - (r1 - r0))])  # pad
-        pr, _ = _grid_params(params, {**spec.grid, names[0]: block_rows}, slice(None))
         t_0, t_1 = t * tchunk, min((t + 1) * tchunk, spec.trials)
-        keys = trial_keys(key, t_0, tchunk)
-        out = jax.device_get(block_fn(keys, pr))
-        region = {names[0]: slice(r0, r1), "trial": slice(t_0, t_1)}
-        vars_ = {}
-        for m in metric_names:
-            a = np.asarray(out[m], float).reshape((rows,) + shape[1:] + (tchunk, len(methods)))
-            vars_[m] = (dims, a[: r1 - r0, ..., : t_1 - t_0, :])
-        xr.Dataset(vars_).to_zarr(store, region={**region, **{n: slice(None) for n in names[1:]},
-                                                 "method": slice(None)}, consolidated=False, zarr_format=2)
-        flag = np.ones((1, 1), bool)
-        xr.Dataset({"done": (("grid_block", "trial_block"), flag)}).to_zarr(
+        vars_ = {m: (dims, values[m][: r1 - r0, ..., : t_1 - t_0, :]) for m in metric_names}
+        region = {names[0]: slice(r0, r1), **{n: slice(None) for n in names[1:]}, "trial": slice(t_0, t_1),
+                  "method": slice(None)}
+        xr.Dataset(vars_).to_zarr(store, region=region, consolidated=False, zarr_format=2)
+        xr.Dataset({"done": (("grid_block", "trial_block"), np.ones((1, 1), bool))}).to_zarr(
             store, region={"grid_block": slice(g, g + 1), "trial_block": slice(t, t + 1)}, consolidated=False,
             zarr_format=2)
-        computed += 1
         if on_block is not None:
             on_block(g, t)
         if bar is not None:
             bar.update(1)
+
+    computed = 0
+    if scheduler is None:
+        for g, t in todo:
+            write(g, t, compute_block(spec, scenario, params, g, t))
+            computed += 1
+    else:
+        # chunks become Dask tasks; results come back to this process, the only writer
+        from distributed import Client, as_completed
+
+        client = scheduler if isinstance(scheduler, Client) else Client(scheduler)
+        try:
+            futures = {client.submit(_dask_block, spec, scenario, params, g, t, x64, pure=False): (g, t)
+                       for g, t in todo}
+            for fut in as_completed(futures):
+                g, t = futures[fut]
+                write(g, t, fut.result())
+                computed += 1
+        finally:
+            if client is not scheduler:
+                client.close()
     if bar is not None:
         bar.close()
     ds = xr.open_zarr(store, consolidated=False)

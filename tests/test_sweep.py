@@ -69,3 +69,16 @@ def test_a_different_sweep_in_the_same_store_is_refused(full_and_resumed):
     d, spec, *_ = full_and_resumed
     with pytest.raises(ValueError, match="different sweep"):
         sweep.run_sweep(spec._replace(trials=6), str(d / "full.zarr"), scenario=SC, progress=False)
+
+
+def test_a_local_dask_cluster_gives_identical_numbers(full_and_resumed, tmp_path):
+    from distributed import Client, LocalCluster
+
+    d, spec, *_ = full_and_resumed
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
+            Client(cluster) as client:
+        r = sweep.run_sweep(spec, str(tmp_path / "dask.zarr"), scenario=SC, progress=False, scheduler=client)
+    assert r["complete"] and r["blocks_computed_now"] == 4
+    a, b = sweep.open_sweep(str(d / "full.zarr")), sweep.open_sweep(str(tmp_path / "dask.zarr"))
+    for m in METRICS:
+        np.testing.assert_array_equal(a[m].values, b[m].values)
