@@ -82,3 +82,18 @@ def test_a_local_dask_cluster_gives_identical_numbers(full_and_resumed, tmp_path
     a, b = sweep.open_sweep(str(d / "full.zarr")), sweep.open_sweep(str(tmp_path / "dask.zarr"))
     for m in METRICS:
         np.testing.assert_array_equal(a[m].values, b[m].values)
+
+
+def test_sweep_bias_study_writes_figures_and_table(tmp_path):
+    from circumnav_jax.studies import sweep_bias
+
+    s = sweep_bias.run(str(tmp_path), a_values=[0.01, 0.3], vio_values=[0.005, 0.02], trials=4, scenario=SC,
+                       progress=False, trial_chunk=4)
+    for f in s["figures"]:
+        assert (tmp_path / f).stat().st_size > 0
+    assert set(s["figures"]) == {"heatmap_rmse.png", "heatmap_radial_bias.png", "vs_vio_sigma.png"}
+    assert "| VIO sigma |" in (tmp_path / "report.md").read_text()
+    # only the modified KF depends on a: the classical KF's numbers are identical along a
+    kf = np.asarray(s["rmse_steady"]["kf"])
+    np.testing.assert_array_equal(kf[0], kf[1])
+    assert not np.array_equal(np.asarray(s["rmse_steady"]["modified_kf"])[0], np.asarray(s["rmse_steady"]["modified_kf"])[1])

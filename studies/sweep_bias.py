@@ -1,0 +1,26 @@
+"""Sweep study: relative-localization bias vs the tanh rate a and the VIO noise (issue 5).
+
+Run `python studies/sweep_bias.py [OUT_DIR] [TRIALS]`; re-running resumes the sweep store.
+Add `--dask-local N` to run the blocks on a local Dask cluster of N workers.
+"""
+
+import sys
+
+if __name__ == "__main__":
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    from circumnav_jax.studies import sweep_bias
+
+    args = [a for a in sys.argv[1:] if not a.startswith("--")]
+    scheduler = None
+    if "--dask-local" in sys.argv:
+        from distributed import Client, LocalCluster
+
+        n = int(sys.argv[sys.argv.index("--dask-local") + 1])
+        args = [a for a in args if a != str(n)]
+        scheduler = Client(LocalCluster(n_workers=n, threads_per_worker=1, dashboard_address=None))
+    out = args[0] if args else "results/sweep-bias"
+    trials = int(args[1]) if len(args) > 1 else 100
+    s = sweep_bias.run(out, trials=trials, scheduler=scheduler)
+    print(f"sweep-bias: {s['seconds']:.1f} s; report: {out}/report.md")
