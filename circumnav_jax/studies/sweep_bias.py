@@ -28,7 +28,7 @@ def run(out_dir: str, a_values=None, vio_values=None, trials: int = 100, seed: i
         params=None, progress: bool | None = None, trial_chunk: int = 100, scheduler=None) -> dict:
     """Run (or resume) the sweep into ``out_dir/sweep.zarr`` and write figures, report and JSON."""
     t0 = time.perf_counter()
-    a_values = np.linspace(0.01, 0.5, 8) if a_values is None else np.asarray(a_values, float)
+    a_values = np.array([0.01, 0.02, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5]) if a_values is None else np.asarray(a_values, float)
     vio_values = np.array([0.0025, 0.005, 0.01, 0.02, 0.04]) if vio_values is None else np.asarray(vio_values, float)
     os.makedirs(out_dir, exist_ok=True)
     spec = sweep.SweepSpec("relative-localization", {"a": a_values, "vio_sigma": vio_values}, trials, seed,
@@ -105,6 +105,18 @@ def _figures(out_dir, a, vio, methods, rmse, rmse_lo, rmse_hi, rad, rad_lo, rad_
     return files
 
 
+def _cut_text(methods, rad_a):
+    """How much the modified and bias-compensated KFs cut the classical KF's |radial bias| (range over VIO sigma)."""
+    if not {"kf", "modified_kf", "bias_compensated_kf"} <= set(methods):
+        return "see the table"
+    kf = np.abs(rad_a[:, methods.index("kf")])
+    out = []
+    for m in ("modified_kf", "bias_compensated_kf"):
+        cut = 100 * (1 - np.abs(rad_a[:, methods.index(m)]) / kf)
+        out.append(f"the {LABELS[m]} cuts its magnitude by {cut.min():.0f}-{cut.max():.0f} %")
+    return " and ".join(out)
+
+
 def _report(out_dir, s, a, vio, methods, rmse, rad, rad_lo, rad_hi):
     ia = int(np.argmin(np.abs(a - 0.05)))
     lines = [
@@ -121,7 +133,10 @@ def _report(out_dir, s, a, vio, methods, rmse, rad, rad_lo, rad_hi):
     for j, v in enumerate(vio):
         lines.append(f"| {v:g} | " + " | ".join(
             f"{rad[ia, j, i]:+.3f} [{rad_lo[ia, j, i]:+.3f}, {rad_hi[ia, j, i]:+.3f}]" for i in range(len(methods))) + " |")
-    lines += ["", "Best a for the modified KF (lowest steady RMSE) by VIO sigma: "
+    lines += ["", "After the 30 s burn-in, tanh(a k) is above 0.99 for every a >= 0.01 (k >= 300), so a shapes only the "
+              "transient and the steady numbers are nearly flat in a. The VIO noise drives the bias: the classical "
+              "KF's inward bias grows with it (errors in variables); " + _cut_text(methods, rad[ia]) + ".", "",
+              "Best a for the modified KF (lowest steady RMSE) by VIO sigma: "
               + ", ".join(f"{v:g}: {b:.3g}" for v, b in s["best_a_for_modified_kf_by_vio_sigma"].items()) + ".", "",
               "## Figures", ""]
     lines += [f"![{f}]({f})" for f in s["figures"]]
