@@ -45,30 +45,27 @@ def _study(name: str, trials: int, seed: int, out: str | None, quick: bool = Fal
            target_filter: str | None = None) -> dict:
     import numpy as np
 
+    from .scenario import default_params
+
+    params = default_params(np.float32 if float32 else np.float64)
     if name == "relative-localization":
-        from .scenario import default_params
         from .studies import relative_localization as rl
 
         hyp = min(200, trials) if not quick else min(50, trials)
         cfg = rl.StudyConfig(trials=trials, seed=seed, hypothesis_trials=hyp,
                              chunk_size=chunk_size or min(hyp, trials), progress=False if quiet else None)
-        params = default_params(np.float32 if float32 else np.float64)
         return rl.main_summary(rl.run(cfg, out_dir=out, params=params))
     if name == "dkf-occlusion":
-        from .scenario import default_params
         from .studies import dkf_occlusion as dk
 
         cfg = dk.StudyConfig(trials=trials, seed=seed, chunk_size=chunk_size, progress=False if quiet else None,
                              sensitivity_trials=20 if quick else 100)
-        params = default_params(np.float32 if float32 else np.float64)
         return dk.main_summary(dk.run(cfg, out_dir=out, params=params))
     if name == "circumnavigation":
-        from .scenario import default_params
         from .studies import circumnavigation as cn
 
         cfg = cn.StudyConfig(trials=trials, seed=seed, chunk_size=chunk_size, dkf=target_filter or "ci_dkf",
                              per_n_trials=4 if quick else 24, progress=False if quiet else None)
-        params = default_params(np.float32 if float32 else np.float64)
         return cn.main_summary(cn.run(cfg, out_dir=out, params=params))
     raise ValueError(f"unknown study {name!r}; available: {', '.join(STUDIES)}")
 

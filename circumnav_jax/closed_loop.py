@@ -29,9 +29,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import dynamics, formation_control as fc, uwb_preprocessing, visibility
+from . import dynamics, formation_control as fc, sensors, uwb_preprocessing, visibility
 from .event_triggered_dkf import DkfInputs, DkfNeighbours, DkfParams, DkfState, TargetFilter, ci_dkf
-from .open_loop_simulation import StereoParams, link_table, neighbour_table, stereo_sigma
+from .open_loop_simulation import StereoParams, link_table, neighbour_table, stereo_measurements
 from .relative_kf import RelativeFilter, RelInputs, modified_kf
 from .scenario import Params, Scenario
 
@@ -280,10 +280,8 @@ def draw_loop_noise(key, scenario: Scenario, params: Params) -> LoopNoise:
     n = params.noise
     shapes = {"w": (T, N, 2), "w0": (T, 2), "gauss": (T, L, R), "mu": (T, N, 2), "stereo": (T + 1, N, 2),
               "rel0": (N, M, 2)}
-    sizes = [int(np.prod(v)) for v in shapes.values()]
     kn, ku = jax.random.split(key)
-    flat = jax.random.normal(kn, (sum(sizes),), dtype)
-    z = dict(zip(shapes, [a.reshape(s) for a, s in zip(jnp.split(flat, np.cumsum(sizes)[:-1]), shapes.values())]))
+    z = sensors.standard_normals(kn, shapes, dtype)
     unif_uwb = jax.random.uniform(ku, (2, T, L, R), dtype)
     unif_loss = jax.random.uniform(jax.random.fold_in(ku, 1), (T, N, M), dtype)
     outlier = jnp.where(unif_uwb[0] < n.uwb_outlier_prob,
@@ -305,7 +303,7 @@ def run_closed_loop(noise: LoopNoise, scenario: Scenario, params: Params, cl: Cl
                     rel_filter: RelativeFilter | None = None, dkf_filter: TargetFilter | None = None) -> LoopRecord:
     """The loop of :func:`simulate_closed_loop` on given random numbers."""
     dtype = jnp.asarray(params.traj.radius).dtype
-    dt, T, R, N = scenario.dt, scenario.n_steps, scenario.uwb_ratio, scenario.n_agents
+    dt, T, N = scenario.dt, scenario.n_steps, scenario.n_agents
     rel_filter = rel_filter or modified_kf(dt)
     dkf_filter = dkf_filter or ci_dkf(dt)
     n = params.noise
@@ -314,9 +312,6 @@ def run_closed_loop(noise: LoopNoise, scenario: Scenario, params: Params, cl: Cl
     L, M = links.shape[0], N - 1
     present = jnp.asarray(cl.fail_time) > 0
     timeout_steps = jnp.ceil(cl.comm.timeout_s / dt)
-    z = {"stereo": noise.stereo, "rel0": noise.rel0, "w": noise.w, "w0": noise.w0, "gauss": noise.gauss,
-         "mu": noise.mu}
-    outlier, unif_loss = noise.outlier, noise.loss
     loss = jnp.broadcast_to(jnp.asarray(cl.comm.loss, dtype), (N, N))
     hear = (jnp.asarray(cl.comm.adjacency) > 0)[jnp.arange(N)[:, None], nbr]  # (N, M)
     loss_nb = loss[jnp.arange(N)[:, None], nbr]
@@ -332,22 +327,19 @@ def run_closed_loop(noise: LoopNoise, scenario: Scenario, params: Params, cl: Cl
     xq0 = jnp.concatenate([pq0, jnp.broadcast_to(v0_ref, (N, 2))], -1)
     psi0 = jnp.arctan2(p0_ref[1] - pq0[:, 1], p0_ref[0] - pq0[:, 0])
 
-    def stereo(pq, pt, psi, noise, alive):
+    def stereo(pq, pt, psi, nz, alive):
         vis = jax.vmap(lambda p, y: _visible(p, y, pt, occ, cl.stereo))(pq, psi) & alive
-        rel = pq - pt[None]
-        q = jnp.where(vis[:, None], rel + stereo_sigma(rel, cl.stereo)[:, None] * noise, jnp.nan)
-        s = stereo_sigma(jnp.where(vis[:, None], q, 0.0), cl.stereo)
-        eye = jnp.eye(2, dtype=dtype)
-        return q, jnp.where(vis[:, None, None], (s ** 2)[:, None, None] * eye, eye), vis
+        q, Rq = stereo_measurements(pq, pt, vis, nz, cl.stereo)
+        return q, Rq, vis
 
     # initial agent states: relative filters from approximately known positions, DKF from
     # the first stereo measurement, phases from the own estimated bearing
-    q0, Rq0, vis0 = stereo(pq0, xt0[:2], psi0, z["stereo"][0], present)
+    q0, Rq0, vis0 = stereo(pq0, xt0[:2], psi0, noise.stereo[0], present)
     rel_true0 = xq0[:, None, :] - xq0[nbr]
     r0 = rel_filter.init(params.filt)
     sig = cl.rel_init_sigma
     rel0 = r0._replace(
-        x=rel_true0.at[..., :2].add(sig * z["rel0"]).at[..., 2:].set(0.0),
+        x=rel_true0.at[..., :2].add(sig * noise.rel0).at[..., 2:].set(0.0),
         P=jnp.broadcast_to(jnp.diag(jnp.stack([sig ** 2, sig ** 2, 1.0, 1.0]).astype(dtype)), (N, M, 4, 4)),
         d_prev=jnp.full((N, M), jnp.nan, dtype), k=jnp.zeros((N, M), r0.k.dtype))
     pvar = jnp.where(vis0, Rq0[:, 0, 0], 25.0)
@@ -379,11 +371,10 @@ def run_closed_loop(noise: LoopNoise, scenario: Scenario, params: Params, cl: Cl
         u0 = cl.path.kp * (p_ref - xt[:2]) + cl.path.kv * (v_ref - xt[2:])
         xt_new = dynamics.double_integrator_step(xt, u0, cl.path.jitter * w0k, dt)
         # 2. sensors
-        p_rel_a = xq[links[:, 0], :2] - xq[links[:, 1], :2]
-        p_rel_b = xq_new[links[:, 0], :2] - xq_new[links[:, 1], :2]
-        frac = jnp.arange(1, R + 1, dtype=dtype) / R
-        pr = p_rel_a[:, None, :] + frac[None, :, None] * (p_rel_b - p_rel_a)[:, None, :]
-        raw = jnp.sqrt(jnp.sum(pr * pr, -1)) + n.uwb_sigma * gk + ok
+        p_rel = jnp.stack([xq[links[:, 0], :2] - xq[links[:, 1], :2],
+                           xq_new[links[:, 0], :2] - xq_new[links[:, 1], :2]], axis=1)  # (L, 2 times, 2)
+        raw = jax.vmap(lambda p, g, o: sensors.uwb_raw_series(p, g[None], o[None], 0.0)[0][0])(
+            p_rel, n.uwb_sigma * gk, ok)
         link_alive = alive[links[:, 0]] & alive[links[:, 1]]
         raw = jnp.where(link_alive[:, None], raw, jnp.nan)
         uwb, d_link, _ = jax.vmap(lambda s, r: uwb_preprocessing.filter_period(s, r, params.uwb, scenario.uwb_reset_after))(uwb, raw)
@@ -408,6 +399,7 @@ def run_closed_loop(noise: LoopNoise, scenario: Scenario, params: Params, cl: Cl
         return (xq_new, xt_new, psi_new, uwb, ag_new), rec
 
     ks = jnp.arange(T, dtype=dtype)
-    xs = (ks, params.noise.accel_sigma * z["w"], z["w0"], z["gauss"], outlier, z["mu"], z["stereo"][1:], unif_loss)
+    xs = (ks, params.noise.accel_sigma * noise.w, noise.w0, noise.gauss, noise.outlier, noise.mu, noise.stereo[1:],
+          noise.loss)
     _, rec = jax.lax.scan(body, (xq0, xt0, psi0, uwb0, agents0), xs)
     return rec

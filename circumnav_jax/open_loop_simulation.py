@@ -37,7 +37,7 @@ from .scenario import Params, Scenario
 
 __all__ = ["TargetParams", "StereoParams", "OpenLoopParams", "OpenLoopTrajectory",
            "default_open_loop_params", "neighbour_table", "link_table", "target_script",
-           "stereo_sigma", "simulate_open_loop"]
+           "stereo_sigma", "stereo_measurements", "simulate_open_loop"]
 
 
 class TargetParams(NamedTuple):
@@ -165,18 +165,24 @@ class OpenLoopTrajectory(NamedTuple):
     uwb: uwb_preprocessing.UwbInfo
 
 
+def stereo_measurements(p_quads, p_target, vis, noise, sp: StereoParams):
+    """q_i0 = p_i - p_0 + sigma(range) * noise for the quadrotors that see the target (NaN for
+    the others) and the covariance each assigns to it: the noise model at the *measured*
+    range (identity where NaN). p_quads (N, 2), p_target (2,), vis (N,), noise (N, 2)."""
+    rel = p_quads - p_target[None]
+    q = jnp.where(vis[:, None], rel + stereo_sigma(rel, sp)[:, None] * noise, jnp.nan)
+    s_meas = stereo_sigma(jnp.where(vis[:, None], q, 0.0), sp)
+    eye = jnp.eye(2, dtype=p_quads.dtype)
+    return q, jnp.where(vis[:, None, None], (s_meas ** 2)[:, None, None] * eye, eye)
+
+
 def _stereo(p_quads, p_target, yaw, noise, ol: OpenLoopParams):
     occ = visibility.Occluders(
         circles=jnp.asarray(ol.occluders.circles).reshape(-1, 3).at[:, :2].add(ol.occluders_follow * p_target),
         boxes=jnp.asarray(ol.occluders.boxes).reshape(-1, 5).at[:, :2].add(ol.occluders_follow * p_target))
     vis = jax.vmap(lambda p, psi: visibility.is_visible(p, psi, p_target, occ, ol.stereo.fov, ol.stereo.max_range))(
         p_quads, yaw)
-    rel = p_quads - p_target[None]
-    q = rel + stereo_sigma(rel, ol.stereo)[:, None] * noise
-    q = jnp.where(vis[:, None], q, jnp.nan)
-    s_meas = stereo_sigma(jnp.where(vis[:, None], q, 0.0), ol.stereo)
-    eye = jnp.eye(2, dtype=p_quads.dtype)
-    R = jnp.where(vis[:, None, None], (s_meas ** 2)[:, None, None] * eye, eye)
+    q, R = stereo_measurements(p_quads, p_target, vis, noise, ol.stereo)
     return q, R, vis
 
 
@@ -196,10 +202,8 @@ def simulate_open_loop(key, scenario: Scenario, params: Params, ol: OpenLoopPara
     # two draws for the whole trial (each random call costs compile time), sliced by use
     shapes = {"w": (T, N, 2), "w0": (T, 2), "gauss": (T, L, R), "eps_b": (L, T, R), "mu": (T, N, 2),
               "vel_bias": (N, 2), "b0": (L,), "stereo": (T + 1, N, 2)}
-    sizes = [int(np.prod(v)) for v in shapes.values()]
     kn, ku = jax.random.split(key)
-    flat = jax.random.normal(kn, (sum(sizes),), dtype)
-    z = dict(zip(shapes, [a.reshape(shp) for a, shp in zip(jnp.split(flat, np.cumsum(sizes)[:-1]), shapes.values())]))
+    z = sensors.standard_normals(kn, shapes, dtype)
     unif = jax.random.uniform(ku, (2, T, L, R), dtype)
     w = n.accel_sigma * z["w"]
     w0 = ol.target.jitter * z["w0"]

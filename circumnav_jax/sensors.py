@@ -17,7 +17,7 @@ import jax.numpy as jnp
 
 from .scenario import NoiseParams
 
-__all__ = ["uwb_raw_series", "ou_bias_series", "vio_displacement_series"]
+__all__ = ["uwb_raw_series", "ou_bias_series", "vio_displacement_series", "standard_normals"]
 
 
 def uwb_raw_series(p_rel, gauss, outlier, bias):
@@ -66,3 +66,14 @@ def ou_bias_series(b0, eps, dt_uwb, noise: NoiseParams):
 def vio_displacement_series(p_all, vel_bias, mu, dt):
     """delta_i,k = p_i,k - p_i,k-1 + dt bias_i + mu_i,k for a position series (T + 1, N, 2)."""
     return p_all[1:] - p_all[:-1] + dt * vel_bias[None] + mu
+
+
+def standard_normals(key, shapes: dict, dtype):
+    """{name: standard normals of shapes[name]} from one draw of their total size, split in
+    order (each random call costs compile time, so a trial draws once)."""
+    import numpy as np
+
+    sizes = [int(np.prod(v)) for v in shapes.values()]
+    flat = jax.random.normal(key, (sum(sizes),), dtype)
+    parts = jnp.split(flat, np.cumsum(sizes)[:-1])
+    return {name: a.reshape(shp) for (name, shp), a in zip(shapes.items(), parts)}

@@ -26,6 +26,7 @@ Metrics (truth side, live quadrotors, 95 % CIs over trials):
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import time
@@ -133,7 +134,6 @@ def trial(key, params: Params, cl: ClosedLoopParams, scenario: Scenario, dkf_nam
     out = dict(
         radius_rms=jnp.sqrt(jnp.sum(r_err ** 2 * w) / nw),
         spacing_mean=jnp.sum(spacing * ws) / jnp.maximum(jnp.sum(ws), 1.0),
-        spacing_p95_proxy=jnp.max(jnp.where(steady, spacing, 0.0)),
         spacing_tail_max=jnp.max(jnp.where(tail, spacing, 0.0)),
         reform=reform,
         target_mse=jnp.sum(est * w) / nw,
@@ -186,15 +186,17 @@ def run(config: StudyConfig = StudyConfig(), out_dir: str | None = None, scenari
         params: Params | None = None, figures: bool = True) -> dict:
     t0 = time.perf_counter()
     params = params or default_params()
-    validate(scenario or default_scenario(3), params)
+    sc3 = scenario or default_scenario(3)
+    if sc3.n_agents != 3:
+        raise ValueError(f"the circumnavigation study's scenario has 3 agent slots, got n_agents={sc3.n_agents}")
+    sc8 = dataclasses.replace(sc3, n_agents=N_SLOTS)  # the N = 2..8 runs
+    validate(sc3, params)
     if config.dkf not in DKF:
         raise ValueError(f"unknown target filter {config.dkf!r}; choose from {list(DKF)}")
     key = jax.random.PRNGKey(config.seed)
     dtype = np.asarray(params.traj.radius).dtype
 
     chunk = config.chunk_size or max(2, -(-min(config.per_n_trials, config.trials) // 2) * 2)
-    sc3 = scenario if scenario is not None and scenario.n_agents == 3 else default_scenario(3)
-    sc8 = default_scenario(N_SLOTS)
 
     def trial3(k, p, c):
         return trial(k, p, c, sc3, config.dkf)

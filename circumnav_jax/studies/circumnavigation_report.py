@@ -6,31 +6,16 @@ import os
 
 import numpy as np
 
+from .plotting import pyplot, save
 from .circumnavigation import N_SLOTS, OCCLUDERS, REFORM_TOL_DEG, STEADY_S, T_FAIL, WAYPOINTS
 
 COLORS = ["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink", "tab:gray"]
 
 
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def _save(fig, out_dir, name):
-    import matplotlib.pyplot as plt
-
-    fig.tight_layout()
-    fig.savefig(os.path.join(out_dir, name), dpi=110)
-    plt.close(fig)
-    return name
 
 
 def write_figures(out_dir, raw, scenario) -> list[str]:
-    plt = _plt()
+    plt = pyplot()
     files = []
     every = scenario.record_every
     res = raw["failure"]
@@ -66,7 +51,7 @@ def write_figures(out_dir, raw, scenario) -> list[str]:
     ax.set_ylabel("y (m)")
     ax.set_title(f"Fig. 8 in simulation (trial 0): quadrotor {2} fails at t2 = {T_FAIL:.0f} s (x: failed)")
     ax.legend(fontsize=8, loc="upper right")
-    files.append(_save(fig, out_dir, "fig8_trajectories.png"))
+    files.append(save(fig, out_dir, "fig8_trajectories.png"))
 
     # radius error, spacing error, target-estimate error vs time (median and 5-95 % over trials)
     fig, axes = plt.subplots(3, 1, figsize=(10, 8), sharex=True)
@@ -86,7 +71,7 @@ def write_figures(out_dir, raw, scenario) -> list[str]:
     axes[0].legend(fontsize=8)
     axes[-1].set_xlabel("time (s); dashed: failure at t2")
     fig.suptitle(f"Median and 5-95 % band over {raw['failure']['spacing_t'].shape[0]} trials")
-    files.append(_save(fig, out_dir, "errors_vs_time.png"))
+    files.append(save(fig, out_dir, "errors_vs_time.png"))
 
     # swarm-size adaptation
     ns = [n for n in range(2, N_SLOTS + 1) if f"n{n}" in raw]
@@ -100,7 +85,7 @@ def write_figures(out_dir, raw, scenario) -> list[str]:
     ax.set_ylabel("spacing error (deg), median")
     ax.set_title("Swarm-size adaptation: spacing error vs time, no failure")
     ax.legend(fontsize=8, ncol=4)
-    files.append(_save(fig, out_dir, "spacing_vs_n.png"))
+    files.append(save(fig, out_dir, "spacing_vs_n.png"))
     return files
 
 

@@ -6,6 +6,7 @@ import os
 
 import numpy as np
 
+from .plotting import pyplot, save
 from .dkf_occlusion import ALL, LABELS, METHODS, SINCE_BIN_S, SINCE_BINS, VARIANTS
 
 COLORS = {"event_dkf": "tab:blue", "always_fuse_dkf": "tab:purple", "ci_dkf": "tab:green",
@@ -14,22 +15,6 @@ COLORS = {"event_dkf": "tab:blue", "always_fuse_dkf": "tab:purple", "ci_dkf": "t
 THRESHOLD = 0.5
 
 
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def _save(fig, out_dir, name):
-    fig.tight_layout()
-    fig.savefig(os.path.join(out_dir, name), dpi=110)
-    import matplotlib.pyplot as plt
-
-    plt.close(fig)
-    return name
 
 
 def _shade(ax, t, visible):
@@ -42,7 +27,7 @@ def _shade(ax, t, visible):
 
 
 def write_figures(out_dir, raw, results, scenario) -> list[str]:
-    plt = _plt()
+    plt = pyplot()
     files = []
     every = scenario.record_every
     for variant in VARIANTS:
@@ -65,7 +50,7 @@ def write_figures(out_dir, raw, results, scenario) -> list[str]:
         np.atleast_1d(axes)[0].legend(fontsize=7, ncol=2, loc="upper left")
         np.atleast_1d(axes)[-1].set_xlabel("time (s); grey: target occluded from this quadrotor")
         fig.suptitle(f"Fig. 7 in simulation ({variant} target, trial 0): measurement and estimation errors")
-        files.append(_save(fig, out_dir, f"fig7_{variant}.png"))
+        files.append(save(fig, out_dir, f"fig7_{variant}.png"))
 
         # mean estimation error over trials vs time, quad 1
         fig, ax = plt.subplots(figsize=(10, 3.5))
@@ -79,7 +64,7 @@ def write_figures(out_dir, raw, results, scenario) -> list[str]:
         ax.set_ylabel("mean $e^e_{1,k}$ (m)")
         ax.set_title(f"Quadrotor 1, mean over {res['event_dkf']['err_t'].shape[0]} trials ({variant} target)")
         ax.legend(fontsize=7, ncol=3)
-        files.append(_save(fig, out_dir, f"mean_error_vs_time_{variant}.png"))
+        files.append(save(fig, out_dir, f"mean_error_vs_time_{variant}.png"))
 
     # RMSE visible / occluded with CIs
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5), sharey=True)
@@ -98,7 +83,7 @@ def write_figures(out_dir, raw, results, scenario) -> list[str]:
         ax.set_title(f"{variant} target: RMSE visible (plain) / occluded (hatched), 95 % CI")
     axes[0].set_ylabel("RMSE of $\\hat p_{i0}$ (m)")
     axes[0].legend(fontsize=8)
-    files.append(_save(fig, out_dir, "rmse_visible_occluded.png"))
+    files.append(save(fig, out_dir, "rmse_visible_occluded.png"))
 
     # error vs time since the occlusion began
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5), sharey=True)
@@ -115,7 +100,7 @@ def write_figures(out_dir, raw, results, scenario) -> list[str]:
         ax.set_title(f"{variant} target: RMSE while occluded (95 % CI over trials)")
     axes[0].set_ylabel("RMSE of $\\hat p_{i0}$ (m)")
     axes[0].legend(fontsize=7)
-    files.append(_save(fig, out_dir, "error_since_occlusion.png"))
+    files.append(save(fig, out_dir, "error_since_occlusion.png"))
 
     # ANEES with bounds
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5), sharey=True)
@@ -131,7 +116,7 @@ def write_figures(out_dir, raw, results, scenario) -> list[str]:
         ax.set_xticklabels([m.replace("_", "\n", 1) for m in ALL], fontsize=7)
         ax.set_title(f"{variant} target: position ANEES (2 dof)")
     axes[0].legend(fontsize=8)
-    files.append(_save(fig, out_dir, "anees.png"))
+    files.append(save(fig, out_dir, "anees.png"))
 
     # sensitivity of the literal DKF to epsilon and Q (if run)
     sens = results["walking"].get("sensitivity")
@@ -149,7 +134,7 @@ def write_figures(out_dir, raw, results, scenario) -> list[str]:
         ax.set_ylabel("RMSE occluded (m)")
         ax.set_title("Walking target: sensitivity to epsilon and the position entries of Q_i0")
         ax.legend(fontsize=8)
-        files.append(_save(fig, out_dir, "sensitivity_walking.png"))
+        files.append(save(fig, out_dir, "sensitivity_walking.png"))
     return files
 
 

@@ -7,22 +7,15 @@ import os
 import numpy as np
 
 from .. import metrics
+from .plotting import pyplot, save
 from .relative_localization import HYPOTHESIS_SHORT, LABELS, METHODS, PAPER_RMSE, SENSITIVITY
 
 COLORS = {"rls": "tab:orange", "kf": "tab:blue", "modified_kf": "tab:green", "bias_compensated_kf": "tab:red"}
 
 
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
 
 def write_figures(out_dir, res, example, scenario, anees_bounds, hyp) -> list[str]:
-    plt = _plt()
+    plt = pyplot()
     files = []
     t = (np.arange(res["kf"]["err_t"].shape[1]) + 1) * scenario.record_every * scenario.dt
 
@@ -36,7 +29,7 @@ def write_figures(out_dir, res, example, scenario, anees_bounds, hyp) -> list[st
     ax.set_ylabel("y (m)")
     ax.set_title("Fig. 5(a) in simulation: relative position estimates $\\hat p_{12}$ (trial 0)")
     ax.legend(loc="upper right", fontsize=8)
-    files.append(_save(fig, out_dir, "fig5a_xy_estimates.png"))
+    files.append(save(fig, out_dir, "fig5a_xy_estimates.png", dpi=120))
 
     # Fig. 5(b): error vs time, mean and 5-95 % band over trials
     fig, ax = plt.subplots(figsize=(8, 4.5))
@@ -52,7 +45,7 @@ def write_figures(out_dir, res, example, scenario, anees_bounds, hyp) -> list[st
     ax.set_ylabel("$e_{12,k} = \\|\\hat p_{12} - p_{12}\\|$ (m)")
     ax.set_title(f"Fig. 5(b) in simulation: error vs time (mean, 5-95 % band over {e.shape[0]} trials)")
     ax.legend(fontsize=8)
-    files.append(_save(fig, out_dir, "fig5b_error_vs_time.png"))
+    files.append(save(fig, out_dir, "fig5b_error_vs_time.png", dpi=120))
 
     # radial error: the "inside the ground-truth circle" bias
     fig, ax = plt.subplots(figsize=(8, 4.5))
@@ -69,7 +62,7 @@ def write_figures(out_dir, res, example, scenario, anees_bounds, hyp) -> list[st
     ax.set_ylabel("$\\|\\hat p_{12}\\| - \\|p_{12}\\|$ (m)")
     ax.set_title("Radial bias vs time (mean and 95 % CI of the mean)")
     ax.legend(fontsize=8)
-    files.append(_save(fig, out_dir, "radial_bias_vs_time.png"))
+    files.append(save(fig, out_dir, "radial_bias_vs_time.png", dpi=120))
 
     # ANEES vs time with chi-square bounds
     fig, ax = plt.subplots(figsize=(8, 4.5))
@@ -81,7 +74,7 @@ def write_figures(out_dir, res, example, scenario, anees_bounds, hyp) -> list[st
     ax.set_ylabel("ANEES (position, 2 dof)")
     ax.set_title("Consistency: ANEES over trials vs time")
     ax.legend(fontsize=8)
-    files.append(_save(fig, out_dir, "anees_vs_time.png"))
+    files.append(save(fig, out_dir, "anees_vs_time.png", dpi=120))
 
     # hypotheses: steady RMSE per method and noise model
     fig, ax = plt.subplots(figsize=(8, 4.5))
@@ -104,18 +97,9 @@ def write_figures(out_dir, res, example, scenario, anees_bounds, hyp) -> list[st
     ax.set_ylabel("steady RMSE (m), 95 % CI")
     ax.set_title("Ranking under the noise hypotheses")
     ax.legend(fontsize=8)
-    files.append(_save(fig, out_dir, "hypotheses_rmse.png"))
+    files.append(save(fig, out_dir, "hypotheses_rmse.png", dpi=120))
     return files
 
-
-def _save(fig, out_dir, name):
-    path = os.path.join(out_dir, name)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    import matplotlib.pyplot as plt
-
-    plt.close(fig)
-    return name
 
 
 def _f(v, nd=3):

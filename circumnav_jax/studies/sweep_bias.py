@@ -60,11 +60,9 @@ def run(out_dir: str, a_values=None, vio_values=None, trials: int = 100, seed: i
 
 
 def _figures(out_dir, a, vio, methods, rmse, rmse_lo, rmse_hi, rad, rad_lo, rad_hi):
-    import matplotlib
+    from .plotting import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     files = []
     for name, val, cmap, label in (("rmse", rmse, "viridis", "steady RMSE (m)"),
                                    ("radial_bias", rad, "RdBu", "steady radial bias (m)")):
