@@ -4,8 +4,10 @@
   circumnav study dkf-occlusion --trials M --seed S --out DIR [--json]
   circumnav study circumnavigation --trials M --seed S --out DIR [--json]
   circumnav sweep relative-localization --param a=0.01:0.5:20 --param vio_sigma=0.005,0.01 --trials M --out STORE [--json]
+  circumnav sweep dkf-occlusion --param epsilon=0.1,0.5,0.9 --param occlusion_fraction=0.1:0.3:5 --trials M --out STORE
+  circumnav sweep circumnavigation --param kp=0.5,1.5 --param kv=0.5,1.5 --trials M --out STORE [--steps T]
   circumnav reproduce [--quick] [--out DIR] [--json]
-  circumnav bench [--json] [--trials N] [--steps T]
+  circumnav bench [--json] [--trials N] [--steps T] [--closed-loop-trials M] [--scaling 100,1000,...|none]
 
 Entry-point set-up (never done on import of the library): float64 is enabled unless
 ``--float32``; on CPU each core is exposed as a JAX host device so Monte-Carlo chunks are
@@ -23,6 +25,7 @@ import time
 STUDIES = ("relative-localization", "dkf-occlusion", "circumnavigation")
 REPRODUCE_TRIALS = {"relative-localization": (1000, 100), "dkf-occlusion": (1000, 100), "circumnavigation": (200, 20)}
 """Trials per study in ``circumnav reproduce`` (full, --quick)."""
+SWEEP_STUDIES = ("relative-localization", "dkf-occlusion", "circumnavigation")
 
 
 def _setup(float32: bool = False) -> None:
@@ -139,12 +142,26 @@ def cmd_sweep(args) -> int:
     from . import sweep
     from .scenario import default_params
 
-    grid = dict(sweep.parse_param(p) for p in args.param)
+    if args.list_params:
+        for n, doc in sweep.describe(args.study).items():
+            print(f"{n:20s} {doc}")
+        return 0
+    if not args.param or not args.out:
+        raise ValueError("a sweep needs --param (one or more) and --out")
+    grid = dict(sweep.parse_param(p, args.study) for p in args.param)
     if len(grid) != len(args.param):
         raise ValueError("each --param name may appear once")
     spec = sweep.SweepSpec(args.study, grid, args.trials, args.seed, grid_rows=args.grid_rows,
                            trial_chunk=args.trial_chunk)
     params = default_params(np.float32 if args.float32 else np.float64)
+    scenario = sweep.default_scenario(args.study)
+    if args.steps is not None:
+        import dataclasses
+
+        if args.steps * scenario.dt <= scenario.burn_in_s:
+            raise ValueError(f"--steps {args.steps} is not longer than the {scenario.burn_in_s:g} s burn-in "
+                             f"({scenario.burn_in_s / scenario.dt:.0f} steps)")
+        scenario = dataclasses.replace(scenario, n_steps=args.steps)
     scheduler, cluster = args.scheduler, None
     if args.dask_local:
         from distributed import Client, LocalCluster
@@ -153,7 +170,8 @@ def cmd_sweep(args) -> int:
                                dashboard_address=None)
         scheduler = Client(cluster)
     try:
-        r = sweep.run_sweep(spec, args.out, params=params, progress=False if args.json else None, scheduler=scheduler)
+        r = sweep.run_sweep(spec, args.out, scenario=scenario, params=params, progress=False if args.json else None,
+                            scheduler=scheduler)
     finally:
         if cluster is not None:
             scheduler.close()
@@ -170,17 +188,40 @@ def cmd_bench(args) -> int:
     _setup(args.float32)
     import numpy as np
 
-    from . import bench
+    from . import bench, bench_closed_loop as bcl
 
-    r = bench.run(trials=args.trials, steps=args.steps, repeats=args.repeats,
-                  dtype=np.float32 if args.float32 else np.float64)
+    dtype = np.float32 if args.float32 else np.float64
+    t0 = time.perf_counter()
+    r = bench.run(trials=args.trials, steps=args.steps, repeats=args.repeats, dtype=dtype)
+    if args.closed_loop_trials > 0:
+        say = (lambda m: None) if args.json else print
+        say("closed loop (N = 3, 6) against the NumPy batched and filterpy loops ...")
+        cl = bcl.run_closed_loop_bench(trials=args.closed_loop_trials, steps=args.closed_loop_steps,
+                                       repeats=args.repeats, dtype=dtype)
+        r["closed_loop"] = cl
+        r["compile_seconds"] = cl["3"]["compile_seconds"]
+        r["closed_loop_precision"] = bcl.float32_vs_float64(args.closed_loop_trials, args.closed_loop_steps,
+                                                            args.repeats)
+        sizes = [int(float(v)) for v in args.scaling.split(",")] if args.scaling != "none" else []
+        if sizes:
+            r["scaling"] = bcl.scaling(sizes, steps=args.closed_loop_steps,
+                                       progress=lambda row: say(f"  {row['trials']} trials: "
+                                                                f"{row['trial_steps_per_s'] / 1e3:.0f} k trial-steps/s, "
+                                                                f"peak {row['peak_rss_gib']:.2f} GiB"))
+            big = [row for row in r["scaling"] if row["trials"] >= 100000]
+            if big:
+                r["peak_memory_gib_1e5_trials"] = big[0]["peak_rss_gib"]
+    r["seconds_total"] = time.perf_counter() - t0
     if args.json:
         _print_json(r)
     else:
         print(f"modified KF ({r['dtype']}, {r['trials']} trials x {r['steps']} steps, {len(r['devices'])} devices): "
               f"{r['modified_kf_steps_per_s'] / 1e6:.2f} M filter-steps/s (median of {r['repeats']})")
         print(f"numpy batched oracle: {r['numpy_oracle_steps_per_s'] / 1e6:.3f} M filter-steps/s")
-        print(f"ratio: {r['ratio_vs_numpy']:.1f}x")
+        for n, c in r.get("closed_loop", {}).items():
+            print(f"closed loop N = {n}: {c['trial_steps_per_s'] / 1e3:.0f} k trial-steps/s, "
+                  f"{c['ratio_vs_numpy']:.1f}x NumPy batched, {c['ratio_vs_filterpy']:.0f}x filterpy loop, "
+                  f"compile {c['compile_seconds']:.1f} s")
     return 0
 
 
@@ -209,11 +250,15 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(func=cmd_reproduce)
 
     w = sub.add_parser("sweep", help="a parameter grid x M trials into a resumable xarray/Zarr store")
-    w.add_argument("study", choices=("relative-localization",))
-    w.add_argument("--param", action="append", required=True, help="name=lo:hi:n or name=v1,v2,... (repeatable)")
+    w.add_argument("study", choices=SWEEP_STUDIES)
+    w.add_argument("--param", action="append", default=None,
+                   help="name=lo:hi:n or name=v1,v2,... (repeatable; --list-params shows the study's names)")
+    w.add_argument("--list-params", action="store_true", help="print the study's sweepable parameters and exit")
+    w.add_argument("--steps", type=_positive_int, default=None,
+                   help="scenario length in steps of 0.1 s (default: the study's, 900 / 1200 / 1200)")
     w.add_argument("--trials", type=_positive_int, default=200)
     w.add_argument("--seed", type=int, default=0)
-    w.add_argument("--out", required=True, help="the Zarr store (re-running resumes it)")
+    w.add_argument("--out", default=None, help="the Zarr store (re-running resumes it)")
     w.add_argument("--grid-rows", type=_positive_int, default=1, help="rows of the first parameter per block")
     w.add_argument("--trial-chunk", type=_positive_int, default=100)
     w.add_argument("--scheduler", default=None, help="a Dask scheduler address tcp://HOST:PORT: blocks become tasks")
@@ -223,12 +268,17 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--float32", action="store_true")
     w.set_defaults(func=cmd_sweep)
 
-    b = sub.add_parser("bench", help="relative-filter throughput vs the numpy batched oracle")
+    b = sub.add_parser("bench", help="filter and closed-loop throughput vs NumPy and filterpy baselines")
     b.add_argument("--trials", type=_positive_int, default=8192)
     b.add_argument("--steps", type=_positive_int, default=900)
     b.add_argument("--repeats", type=_positive_int, default=5)
     b.add_argument("--json", action="store_true")
     b.add_argument("--float32", action="store_true")
+    b.add_argument("--closed-loop-trials", type=int, default=4096,
+                   help="trials of the closed-loop section (0 skips it)")
+    b.add_argument("--closed-loop-steps", type=_positive_int, default=600)
+    b.add_argument("--scaling", default="100,1000,10000,100000",
+                   help="trial counts of the closed-loop scaling runs (comma-separated, or 'none')")
     b.set_defaults(func=cmd_bench)
     return p
 

@@ -26,7 +26,7 @@ import numpy as np
 from .visibility import wrap_angle
 
 __all__ = ["ControlParams", "default_control_params", "oscillator_gains", "oscillator_step", "rotation",
-           "desired_states", "saturate", "formation_control", "yaw_control", "bearing_phase"]
+           "desired_states", "desired_xy", "saturate", "saturate_xy", "formation_control", "formation_control_xy", "yaw_control", "bearing_phase"]
 
 
 class ControlParams(NamedTuple):
@@ -72,13 +72,14 @@ def oscillator_step(theta_i, theta_j, alive_j, n_live, params: ControlParams, dt
     Args:
       theta_i: own phase; theta_j: (M,) neighbours' phases (as received or predicted);
       alive_j: (M,) bool, neighbour counted as live; n_live: live agents including i.
+      Any trailing batch shape A works: theta_i, n_live of shape A, theta_j, alive_j (M,) + A.
     """
     n_max = theta_j.shape[0] + 1
-    G = oscillator_gains(n_live, n_max, params.g)
-    l = jnp.arange(1, n_max + 1, dtype=jnp.result_type(theta_i))
-    d = theta_i - theta_j  # (M,)
-    terms = (G / (l * n_live))[None, :] * jnp.sin(l[None, :] * d[:, None])  # (M, L)
-    coupling = jnp.sum(jnp.where(alive_j[:, None], terms, 0.0))
+    d = theta_i - theta_j  # (M,) + A
+    coupling = 0.0
+    for l in range(1, n_max + 1):
+        G_l = jnp.where(l <= n_live // 2, params.g, 0.0)
+        coupling = coupling + G_l / (l * n_live) * jnp.sum(jnp.where(alive_j, jnp.sin(l * d), 0.0), axis=0)
     dtheta = 2.0 * jnp.pi * dt / params.period
     return wrap_angle(theta_i + dtheta + dt * coupling)
 
@@ -88,25 +89,65 @@ def rotation(a):
     return jnp.stack([jnp.stack([c, -s]), jnp.stack([s, c])])
 
 
-def desired_states(theta, params: ControlParams, dt: float):
-    """p*_i0, v*_i0 for phases theta (...,) (eq:desired_pos_i0, with p*_i0 in v*: pitfall 7)."""
-    p = params.rho * jnp.stack([jnp.cos(theta), jnp.sin(theta)], axis=-1)
+def desired_xy(theta, params: ControlParams, dt: float):
+    """(p*_x, p*_y, v*_x, v*_y) for phases theta of any shape (eq:desired_pos_i0; v*_i0 =
+    (R_Delta_theta - I) p*_i0 / dt, DESIGN pitfall 7)."""
+    px, py = params.rho * jnp.cos(theta), params.rho * jnp.sin(theta)
     dtheta = 2.0 * jnp.pi * dt / params.period
-    Rm = rotation(dtheta) - jnp.eye(2, dtype=p.dtype)
-    v = p @ Rm.T / dt
-    return p, v
+    c, s = jnp.cos(dtheta) - 1.0, jnp.sin(dtheta)
+    return px, py, (c * px - s * py) / dt, (s * px + c * py) / dt
+
+
+def desired_states(theta, params: ControlParams, dt: float):
+    """p*_i0, v*_i0 (..., 2) for phases theta (...,) (eq:desired_pos_i0, with p*_i0 in v*: pitfall 7)."""
+    px, py, vx, vy = desired_xy(theta, params, dt)
+    return jnp.stack([px, py], -1), jnp.stack([vx, vy], -1)
+
+
+def saturate_xy(U, ux, uy):
+    """s(U, u) on the components of u (any shape), with s(U, 0) = 0 (safe gradient at 0)."""
+    n2 = ux * ux + uy * uy
+    pos = n2 > 0
+    n = jnp.sqrt(jnp.where(pos, n2, 1.0))
+    f = jnp.where(pos, jnp.minimum(U, n) / n, 0.0)
+    return f * ux, f * uy
 
 
 def saturate(U, u):
-    """s(U, u) = min(U, ||u||) / ||u|| u, with s(U, 0) = 0 (safe gradient at 0)."""
-    n2 = jnp.sum(u * u, axis=-1, keepdims=True)
-    pos = n2 > 0
-    n = jnp.sqrt(jnp.where(pos, n2, 1.0))
-    return jnp.where(pos, jnp.minimum(U, n) / n * u, 0.0)
+    """s(U, u) = min(U, ||u||) / ||u|| u for u (..., 2), with s(U, 0) = 0."""
+    return jnp.stack(saturate_xy(U, u[..., 0], u[..., 1]), -1)
+
+
+def formation_control_xy(theta_i, theta_j, alive_j, p_i0, v_i0, p_ij, v_ij, params: ControlParams, dt: float):
+    """eq:formationtrackingcontrol for agent i on components (the implementation).
+
+    Args:
+      theta_i (A), theta_j and alive_j ((M,) + A): own and neighbours' phases, neighbours
+        counted as live.
+      p_i0, v_i0: pairs (x, y) of shape A, the DKF's estimate of the relative state to the target.
+      p_ij, v_ij: pairs of shape (M,) + A, the relative filters' estimates to each neighbour.
+    Returns:
+      pairs (u, u1 before saturation, u2 before saturation).
+    """
+    psx, psy, vsx, vsy = desired_xy(theta_i, params, dt)
+    pjx, pjy, vjx, vjy = desired_xy(theta_j, params, dt)
+    w = alive_j.astype(jnp.result_type(p_i0[0]))
+    e_px = (p_i0[0] - psx) + jnp.sum(w * (p_ij[0] - (psx - pjx)), 0)
+    e_py = (p_i0[1] - psy) + jnp.sum(w * (p_ij[1] - (psy - pjy)), 0)
+    e_vx = (v_i0[0] - vsx) + jnp.sum(w * (v_ij[0] - (vsx - vjx)), 0)
+    e_vy = (v_i0[1] - vsy) + jnp.sum(w * (v_ij[1] - (vsy - vjy)), 0)
+    u1 = (-params.kp * e_px - params.kv * e_vx, -params.kp * e_py - params.kv * e_vy)
+    r = jnp.sqrt(p_i0[0] * p_i0[0] + p_i0[1] * p_i0[1])
+    u2 = (-params.k_rho * (r - params.rho) * p_i0[0], -params.k_rho * (r - params.rho) * p_i0[1])
+    dtheta = 2.0 * jnp.pi * dt / params.period
+    c, s = jnp.cos(dtheta) - 1.0, jnp.sin(dtheta)
+    ffx, ffy = (c * vsx - s * vsy) / dt, (s * vsx + c * vsy) / dt
+    s1, s2 = saturate_xy(params.u1_max, *u1), saturate_xy(params.u2_max, *u2)
+    return (s1[0] + s2[0] + ffx, s1[1] + s2[1] + ffy), u1, u2
 
 
 def formation_control(theta_i, theta_j, alive_j, p_i0, v_i0, p_ij, v_ij, params: ControlParams, dt: float):
-    """eq:formationtrackingcontrol for agent i.
+    """eq:formationtrackingcontrol for agent i, on arrays.
 
     Args:
       theta_i, theta_j (M,), alive_j (M,): own and neighbours' phases, neighbours counted as live.
@@ -115,18 +156,10 @@ def formation_control(theta_i, theta_j, alive_j, p_i0, v_i0, p_ij, v_ij, params:
     Returns:
       (u (2,), u1 (2,) before saturation, u2 (2,) before saturation).
     """
-    ps_i, vs_i = desired_states(theta_i, params, dt)
-    ps_j, vs_j = desired_states(theta_j, params, dt)
-    w = alive_j.astype(p_i0.dtype)[:, None]
-    e_p = (p_i0 - ps_i) + jnp.sum(w * (p_ij - (ps_i[None] - ps_j)), 0)
-    e_v = (v_i0 - vs_i) + jnp.sum(w * (v_ij - (vs_i[None] - vs_j)), 0)
-    u1 = -params.kp * e_p - params.kv * e_v
-    r = jnp.sqrt(jnp.sum(p_i0 * p_i0))
-    u2 = -params.k_rho * (r - params.rho) * p_i0
-    dtheta = 2.0 * jnp.pi * dt / params.period
-    ff = (rotation(dtheta) - jnp.eye(2, dtype=p_i0.dtype)) @ vs_i / dt
-    u = saturate(params.u1_max, u1) + saturate(params.u2_max, u2) + ff
-    return u, u1, u2
+    u, u1, u2 = formation_control_xy(theta_i, theta_j, alive_j, (p_i0[..., 0], p_i0[..., 1]),
+                                     (v_i0[..., 0], v_i0[..., 1]), (p_ij[..., 0], p_ij[..., 1]),
+                                     (v_ij[..., 0], v_ij[..., 1]), params, dt)
+    return jnp.stack(u, -1), jnp.stack(u1, -1), jnp.stack(u2, -1)
 
 
 def bearing_phase(p_i0):
@@ -135,6 +168,8 @@ def bearing_phase(p_i0):
 
 
 def yaw_control(psi, p_i0, params: ControlParams):
-    """eq:yawcontrol: u_psi = -K_psi wrap(psi - psihat), psihat = atan2(-p_y, -p_x); returns (u_psi, psihat)."""
-    psihat = jnp.arctan2(-p_i0[..., 1], -p_i0[..., 0])
+    """eq:yawcontrol: u_psi = -K_psi wrap(psi - psihat), psihat = atan2(-p_y, -p_x); returns (u_psi, psihat).
+    p_i0: an array (..., 2) or a pair (x, y)."""
+    px, py = (p_i0[0], p_i0[1]) if isinstance(p_i0, tuple) else (p_i0[..., 0], p_i0[..., 1])
+    psihat = jnp.arctan2(-py, -px)
     return -params.k_psi * wrap_angle(psi - psihat), psihat

@@ -42,14 +42,17 @@ def default_chunk_size(n_trials: int, n_devices: int | None = None, cap: int = 2
     return int(-(-c // n_devices) * n_devices)
 
 
-def compile_trials(trial_fn: Callable, n_args: int, chunk: int, devices=None) -> CompiledTrials:
+def compile_trials(trial_fn: Callable, n_args: int, chunk: int, devices=None, batched: bool = False) -> CompiledTrials:
     """jit(vmap(trial_fn)) over a chunk of keys, split over ``devices`` when there are several.
+
+    batched: ``trial_fn`` takes the chunk of keys (C,) itself and returns outputs with a
+    leading axis C (e.g. the closed loop, which runs faster with the trials as its last axis).
 
     Pass the result to :func:`run_trials` as ``compiled=`` to reuse one compilation across
     runs that differ only in their array arguments (e.g. the study's noise hypotheses).
     """
     devices = list(devices) if devices is not None else jax.devices()
-    batched = jax.vmap(trial_fn, in_axes=(0,) + (None,) * n_args)
+    batched = trial_fn if batched else jax.vmap(trial_fn, in_axes=(0,) + (None,) * n_args)
     if len(devices) > 1 and chunk % len(devices) == 0:
         from jax.sharding import Mesh, PartitionSpec as P
 

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-__all__ = ["ZERO", "mm", "T", "add", "sub", "inv2", "inv3_sym",
+__all__ = ["ZERO", "mm", "T", "add", "sub", "scale", "inv2", "inv3_sym", "inv4_sym", "sym_from_upper", "upper",
            "to_lists", "to_array", "vec", "quad_form", "symmetrize_upper",
            "inv2_array", "inv4_array"]
 
@@ -79,6 +79,11 @@ def sub(A, B):
 
 
 
+def scale(a, A):
+    """a * A for a scalar (or broadcastable array) a."""
+    return [[_mul(a, e) for e in row] for row in A]
+
+
 def vec(v):
     """Column vector (n x 1) from a list."""
     return [[e] for e in v]
@@ -112,6 +117,50 @@ def inv3_sym(S):
     return [[c00 * idet, c01 * idet, c02 * idet],
             [c01 * idet, c11 * idet, c12 * idet],
             [c02 * idet, c12 * idet, c22 * idet]]
+
+
+def inv4_sym(M):
+    """Inverse of a symmetric 4x4 (invertible leading 2x2 block, e.g. SPD) by 2x2 blocks and
+    the Schur complement S = D - B' A^-1 B; only the upper triangle is computed and the
+    result is exactly symmetric: [[A^-1 + X S^-1 X', -X S^-1], [., S^-1]] with X = A^-1 B."""
+    A = [[M[0][0], M[0][1]], [M[0][1], M[1][1]]]
+    B = [[M[0][2], M[0][3]], [M[1][2], M[1][3]]]
+    D = [[M[2][2], M[2][3]], [M[2][3], M[3][3]]]
+    a, b, d = A[0][0], A[0][1], A[1][1]
+    ia = 1.0 / (a * d - b * b)
+    Ai = [[d * ia, -b * ia], [-b * ia, a * ia]]
+    X = mm(Ai, B)
+    BtX = mm(T(B), X)
+    s00, s01, s11 = D[0][0] - BtX[0][0], D[0][1] - BtX[0][1], D[1][1] - BtX[1][1]
+    isd = 1.0 / (s00 * s11 - s01 * s01)
+    Si = [[s11 * isd, -s01 * isd], [-s01 * isd, s00 * isd]]
+    TR = [[-(X[i][0] * Si[0][j] + X[i][1] * Si[1][j]) for j in range(2)] for i in range(2)]
+    tl = {(i, j): Ai[i][j] - (TR[i][0] * X[j][0] + TR[i][1] * X[j][1]) for i in range(2) for j in range(i, 2)}
+    out = [[None] * 4 for _ in range(4)]
+    out[0][0], out[0][1], out[1][1] = tl[0, 0], tl[0, 1], tl[1, 1]
+    out[1][0] = out[0][1]
+    for i in range(2):
+        for j in range(2):
+            out[i][2 + j] = out[2 + j][i] = TR[i][j]
+    out[2][2], out[2][3], out[3][3] = Si[0][0], Si[0][1], Si[1][1]
+    out[3][2] = out[2][3]
+    return out
+
+
+def upper(A):
+    """The upper-triangle entries of a square nested list, row by row."""
+    n = len(A)
+    return tuple(A[i][j] for i in range(n) for j in range(i, n))
+
+
+def sym_from_upper(u, n: int):
+    """The symmetric n x n nested list whose upper triangle (row by row) is ``u``."""
+    out = [[None] * n for _ in range(n)]
+    it = iter(u)
+    for i in range(n):
+        for j in range(i, n):
+            out[i][j] = out[j][i] = next(it)
+    return out
 
 
 def symmetrize_upper(A):

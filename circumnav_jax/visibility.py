@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 __all__ = ["Occluders", "no_occluders", "segment_hits_circle", "segment_hits_box", "line_of_sight",
-           "in_field_of_view", "is_visible", "wrap_angle"]
+           "in_field_of_view", "is_visible", "is_visible_xy", "wrap_angle"]
 
 
 class Occluders(NamedTuple):
@@ -81,3 +81,36 @@ def in_field_of_view(p_i, psi, p_0, fov_rad, max_range):
 def is_visible(p_i, psi, p_0, occ: Occluders, fov_rad=np.deg2rad(87.0), max_range=8.0):
     """The membership i in O_k: field of view, range and line of sight."""
     return in_field_of_view(p_i, psi, p_0, fov_rad, max_range) & line_of_sight(p_i, p_0, occ)
+
+
+def is_visible_xy(ax, ay, psi, bx, by, occ: Occluders, fov_rad, max_range):
+    """:func:`is_visible` on components of any (broadcasting) shape: quadrotor (ax, ay) with
+    yaw psi, target (bx, by); the occluders are unrolled (their count is static), so a batch
+    of agents and trials stays elementwise."""
+    rx, ry = bx - ax, by - ay
+    dist2 = rx * rx + ry * ry
+    ok = (jnp.abs(wrap_angle(jnp.arctan2(ry, rx) - psi)) <= 0.5 * fov_rad) & (jnp.sqrt(dist2) <= max_range)
+    circles = jnp.asarray(occ.circles).reshape(-1, 3)
+    boxes = jnp.asarray(occ.boxes).reshape(-1, 5)
+    for n in range(circles.shape[0]):
+        cx, cy, r = circles[n, 0], circles[n, 1], circles[n, 2]
+        t = jnp.clip(((cx - ax) * rx + (cy - ay) * ry) / jnp.maximum(dist2, 1e-300), 0.0, 1.0)
+        dx, dy = ax + t * rx - cx, ay + t * ry - cy
+        ok = ok & ~(dx * dx + dy * dy < r * r)
+    eps = 1e-300
+    for n in range(boxes.shape[0]):
+        cx, cy, hl, hw, ang = (boxes[n, i] for i in range(5))
+        cs, sn = jnp.cos(ang), jnp.sin(ang)
+        pa = (cs * (ax - cx) + sn * (ay - cy), -sn * (ax - cx) + cs * (ay - cy))
+        pb = (cs * (bx - cx) + sn * (by - cy), -sn * (bx - cx) + cs * (by - cy))
+        t_enter, t_exit = 0.0, 1.0
+        for a_, b_, h in ((pa[0], pb[0], hl), (pa[1], pb[1], hw)):
+            d = b_ - a_
+            moving = jnp.abs(d) > eps
+            inv = jnp.where(moving, 1.0 / jnp.where(moving, d, 1.0), 0.0)
+            t1, t2 = (-h - a_) * inv, (h - a_) * inv
+            inside = jnp.abs(a_) < h
+            t_enter = jnp.maximum(t_enter, jnp.where(moving, jnp.minimum(t1, t2), jnp.where(inside, -jnp.inf, jnp.inf)))
+            t_exit = jnp.minimum(t_exit, jnp.where(moving, jnp.maximum(t1, t2), jnp.where(inside, jnp.inf, -jnp.inf)))
+        ok = ok & ~((t_enter < t_exit) & (hl > 0) & (hw > 0))
+    return ok

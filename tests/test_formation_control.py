@@ -103,8 +103,7 @@ def test_controller_signatures_take_no_truth():
                "dkfp", "cp", "timeout_steps", "dt"}
     assert set(inspect.signature(cl.agent_update).parameters) <= allowed
     assert set(cl.OwnMeasurements._fields) == {"d", "delta", "psi", "q", "R_q"}
-    assert set(cl.Message._fields) == {"theta", "u_prev", "delta", "x_prior", "P_prior", "q", "R_q", "phase_table",
-                                       "phase_age"}
+    assert set(cl.Message._fields) == {"theta", "u_prev", "delta", "prior", "q", "R_q", "phase_table", "phase_age"}
 
 
 @pytest.fixture(scope="module")

@@ -93,7 +93,8 @@ def test_jax_equals_numpy(raw, sigma, beta, reset_after):
     rtol 1e-13 (XLA may contract beta d + (1 - beta) raw into an FMA, an ulp apart)."""
     d, n, info = jax_samples(reset_after)(raw, sigma, beta)
     d_np, n_np, acc, rej, res, mis = np_samples(raw, sigma, beta, reset_after)
-    np.testing.assert_allclose(np.asarray(d), d_np, rtol=1e-13, atol=0)
+    # atol: XLA on CPU flushes subnormal results (< 2.2e-308) to zero, NumPy keeps them
+    np.testing.assert_allclose(np.asarray(d), d_np, rtol=1e-13, atol=1e-300)
     np.testing.assert_array_equal(np.asarray(n), n_np)
     np.testing.assert_array_equal(np.asarray(info.accepted).astype(bool), acc)
     np.testing.assert_array_equal(np.asarray(info.rejected).astype(bool), rej)

@@ -97,61 +97,75 @@ def _spacing_error_deg(rel, live):
 
 
 def trial(key, params: Params, cl: ClosedLoopParams, scenario: Scenario, dkf_name: str):
-    rec = simulate_closed_loop(key, scenario, params, cl, dkf_filter=DKF[dkf_name](scenario.dt))
+    """The study's metrics of one trial (``key``) or of a batch of trials (keys (B,): run with
+    the trials as the fast axis; every output then has a leading B), reduced inside the loop
+    (streaming: memory does not grow with the horizon) plus coarse series every
+    ``scenario.record_every`` steps for the figures."""
     dt, T = scenario.dt, scenario.n_steps
-    dtype = rec.x_quads.dtype
-    t = (jnp.arange(T) + 1) * dt
-    live = rec.alive
-    rel = rec.x_quads[..., :2] - rec.x_target[:, None, :2]
-    r_err = jnp.sqrt(jnp.sum(rel * rel, -1)) - cl.control.rho
-    spacing = jax.vmap(_spacing_error_deg)(rel, live)
-    t_fail = jnp.min(jnp.where(jnp.asarray(cl.fail_time) > 0, jnp.asarray(cl.fail_time), jnp.inf))
+    dtype = jnp.asarray(params.traj.radius).dtype
+    every = scenario.record_every
+    fail = jnp.asarray(cl.fail_time)
+    t_fail = jnp.min(jnp.where(fail > 0, fail, jnp.inf))
     has_fail = jnp.isfinite(t_fail)
-    after = t >= STEADY_S
-    steady = after & ~(has_fail & (t >= t_fail) & (t < t_fail + STEADY_S))
-    w = (live & after[:, None]).astype(dtype)
-    est = jnp.sum((rec.p_i0_hat - rel) ** 2, -1)
-    nees = metrics.nees_2d(rec.p_i0_hat, rel, rec.P_i0)
-    # pairwise separation of live agents
-    dp = rec.x_quads[:, :, None, :2] - rec.x_quads[:, None, :, :2]
-    dist = jnp.sqrt(jnp.sum(dp * dp, -1))
-    pair_live = live[:, :, None] & live[:, None, :] & ~jnp.eye(live.shape[1], dtype=bool)[None]
-    min_sep = jnp.min(jnp.where(pair_live, dist, jnp.inf))
-    # re-formation: first time after the failure from which spacing < tol for HOLD_S
+    t0 = jnp.where(has_fail, t_fail, 0.0)
     hold = int(round(HOLD_S / dt))
-    ok = (spacing < REFORM_TOL_DEG).astype(jnp.int32)
-    csum = jnp.concatenate([jnp.zeros(1, jnp.int32), jnp.cumsum(ok)])
-    end = jnp.minimum(jnp.arange(T) + hold, T)
-    holds = (csum[end] - csum[jnp.arange(T)]) == (end - jnp.arange(T))
-    holds = holds & (jnp.arange(T) + hold <= T)
-    cand = holds & (t > jnp.where(has_fail, t_fail, 0.0))
-    first = jnp.argmax(cand)
-    reform = jnp.where(jnp.any(cand), t[first] - jnp.where(has_fail, t_fail, 0.0), jnp.inf)
-    tail = t > (T * dt - HOLD_S)
-    u2 = jnp.sum(rec.u * rec.u, -1)
-    nw = jnp.maximum(jnp.sum(w), 1.0)
-    ws = (steady).astype(dtype)
-    out = dict(
-        radius_rms=jnp.sqrt(jnp.sum(r_err ** 2 * w) / nw),
-        spacing_mean=jnp.sum(spacing * ws) / jnp.maximum(jnp.sum(ws), 1.0),
-        spacing_tail_max=jnp.max(jnp.where(tail, spacing, 0.0)),
-        reform=reform,
-        target_mse=jnp.sum(est * w) / nw,
-        target_nees=jnp.sum(nees * w) / nw,
-        min_sep=min_sep,
-        effort=jnp.sum(u2 * w) / nw,
-        u1_max=jnp.max(jnp.where(live, jnp.sqrt(jnp.sum(rec.u1 ** 2, -1)), 0.0)),
-        finite=jnp.all(jnp.isfinite(jnp.where(live[..., None], rec.p_i0_hat, 0.0))),
-        spacing_t=spacing[scenario.record_every - 1::scenario.record_every].astype(jnp.float32),
-        radius_t=jnp.sqrt(jnp.sum(jnp.where(live, r_err ** 2, 0.0), -1) / jnp.maximum(jnp.sum(live, -1), 1))[
-            scenario.record_every - 1::scenario.record_every].astype(jnp.float32),
-        est_t=jnp.sqrt(jnp.sum(jnp.where(live, est, 0.0), -1) / jnp.maximum(jnp.sum(live, -1), 1))[
-            scenario.record_every - 1::scenario.record_every].astype(jnp.float32),
-        xy_t=rec.x_quads[scenario.record_every - 1::scenario.record_every, :, :2].astype(jnp.float32),
-        target_t=rec.x_target[scenario.record_every - 1::scenario.record_every, :2].astype(jnp.float32),
-        alive_t=live[scenario.record_every - 1::scenario.record_every],
-    )
-    return out
+    rho = cl.control.rho
+    big = jnp.asarray(jnp.inf, dtype)
+
+    def per_step(v):
+        live = v.alive
+        rel = v.x_quads[:, :2] - v.x_target[None, :2]
+        r_err = jnp.sqrt(jnp.sum(rel * rel, -1)) - rho
+        est = jnp.sum((v.p_i0_hat - rel) ** 2, -1)
+        return live, rel, r_err, est, _spacing_error_deg(rel, live)
+
+    def update(acc, v, k):
+        live, rel, r_err, est, spacing = per_step(v)
+        t = (k + 1) * dt
+        after = t >= STEADY_S
+        steady = after & ~(has_fail & (t >= t_fail) & (t < t_fail + STEADY_S))
+        w = (live & after).astype(dtype)
+        dp = v.x_quads[:, None, :2] - v.x_quads[None, :, :2]
+        dist = jnp.sqrt(jnp.sum(dp * dp, -1))
+        pair_live = live[:, None] & live[None, :] & ~jnp.eye(live.shape[0], dtype=bool)
+        ok = spacing < REFORM_TOL_DEG
+        run = jnp.where(ok, acc["run"] + 1, 0)
+        t_start = (k - hold + 2) * dt  # time of the step that began the last `hold` ok steps
+        found = jnp.isinf(acc["reform"]) & (run >= hold) & (t_start > t0)
+        return dict(
+            sum_w=acc["sum_w"] + jnp.sum(w), sum_r2=acc["sum_r2"] + jnp.sum(r_err ** 2 * w),
+            sum_est=acc["sum_est"] + jnp.sum(est * w),
+            sum_nees=acc["sum_nees"] + jnp.sum(metrics.nees_2d(v.p_i0_hat, rel, v.P_i0) * w),
+            sum_u2=acc["sum_u2"] + jnp.sum(jnp.sum(v.u * v.u, -1) * w),
+            n_steady=acc["n_steady"] + steady.astype(dtype), sum_spacing=acc["sum_spacing"] + spacing * steady,
+            tail_max=jnp.maximum(acc["tail_max"], jnp.where(t > T * dt - HOLD_S, spacing, 0.0)),
+            min_sep=jnp.minimum(acc["min_sep"], jnp.min(jnp.where(pair_live, dist, jnp.inf))),
+            u1_max=jnp.maximum(acc["u1_max"], jnp.max(jnp.where(live, jnp.sqrt(jnp.sum(v.u1 ** 2, -1)), 0.0))),
+            finite=acc["finite"] & jnp.all(jnp.isfinite(jnp.where(live[:, None], v.p_i0_hat, 0.0))),
+            run=run, reform=jnp.where(found, t_start - t0, acc["reform"]))
+
+    zero = jnp.zeros((), dtype)
+    acc0 = dict(sum_w=zero, sum_r2=zero, sum_est=zero, sum_nees=zero, sum_u2=zero, n_steady=zero, sum_spacing=zero,
+                tail_max=zero, min_sep=big, u1_max=zero, finite=jnp.ones((), bool), run=jnp.zeros((), jnp.int32),
+                reform=big)
+
+    def record(v):
+        live, rel, r_err, est, spacing = per_step(v)
+        n = jnp.maximum(jnp.sum(live), 1)
+        return dict(spacing_t=spacing.astype(jnp.float32),
+                    radius_t=jnp.sqrt(jnp.sum(jnp.where(live, r_err ** 2, 0.0)) / n).astype(jnp.float32),
+                    est_t=jnp.sqrt(jnp.sum(jnp.where(live, est, 0.0)) / n).astype(jnp.float32),
+                    xy_t=v.x_quads[:, :2].astype(jnp.float32), target_t=v.x_target[:2].astype(jnp.float32),
+                    alive_t=live)
+
+    acc, rec = simulate_closed_loop(key, scenario, params, cl, dkf_filter=DKF[dkf_name](dt), reduce=(acc0, update),
+                                    record=record, record_every=every)
+    nw = jnp.maximum(acc["sum_w"], 1.0)
+    return dict(radius_rms=jnp.sqrt(acc["sum_r2"] / nw),
+                spacing_mean=acc["sum_spacing"] / jnp.maximum(acc["n_steady"], 1.0),
+                spacing_tail_max=acc["tail_max"], reform=acc["reform"], target_mse=acc["sum_est"] / nw,
+                target_nees=acc["sum_nees"] / nw, min_sep=acc["min_sep"], effort=acc["sum_u2"] / nw,
+                u1_max=acc["u1_max"], finite=acc["finite"], **rec)
 
 
 def _summary(res: dict, has_failure: bool) -> dict:
@@ -205,7 +219,7 @@ def run(config: StudyConfig = StudyConfig(), out_dir: str | None = None, scenari
         return trial(k, p, c, sc8, config.dkf)
 
     runs, raw = {}, {}
-    compiled = compile_trials(trial3, 2, chunk)
+    compiled = compile_trials(trial3, 2, chunk, batched=True)
     for i, (name, fail_slot) in enumerate((("failure", 1), ("no_failure", None))):
         cl = scenario_params(3, fail_slot, params, dtype, n_slots=3)
         res = run_trials(trial3, jax.random.fold_in(key, i), config.trials, params, cl, compiled=compiled,
@@ -214,7 +228,7 @@ def run(config: StudyConfig = StudyConfig(), out_dir: str | None = None, scenari
         raw[name] = res
     per_n = {}
     if config.per_n_trials > 0:
-        compiled8 = compile_trials(trial8, 2, chunk)
+        compiled8 = compile_trials(trial8, 2, chunk, batched=True)
         for n_present in range(2, N_SLOTS + 1):
             cl = scenario_params(n_present, None, params, dtype)
             res = run_trials(trial8, jax.random.fold_in(key, 100 + n_present), config.per_n_trials, params, cl,
