@@ -18,7 +18,8 @@ In the same process, on the same scenario:
 Rates are medians over repeats; ratios are JAX rate / baseline rate.
 
 Scaling (:func:`scaling`) runs each trial count in a fresh subprocess and reports its peak
-resident memory (``ru_maxrss``), so one size's buffers do not count against the next.
+resident memory (``VmHWM`` of /proc/self/status: the whole process, Python and XLA
+included), so one size's buffers do not count against the next.
 """
 
 from __future__ import annotations
@@ -179,7 +180,9 @@ import jax
 jax.config.update("jax_enable_x64", True)
 from circumnav_jax.bench_closed_loop import jax_rate
 r = jax_rate(%d, %d, %d, repeats=1, chunk=%d)
-r["peak_rss_gib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+# VmHWM: this process's peak resident set (ru_maxrss would include the parent's at fork)
+hwm = [l for l in open("/proc/self/status") if l.startswith("VmHWM")]
+r["peak_rss_gib"] = (int(hwm[0].split()[1]) if hwm else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) / 2**20
 print(json.dumps(r))
 """
 

@@ -564,7 +564,7 @@ def _loop(first, block_noise, S, scenario: Scenario, params: Params, cl: ClosedL
     K = record_every if record is not None else max(d for d in range(1, 11) if T % d == 0)
     if reduce is not None:
         acc0, upd = reduce
-        acc0 = jax.tree_util.tree_map(lambda a: full(jnp.asarray(a), jnp.shape(a)), acc0)
+        acc0 = jax.tree_util.tree_map(lambda a: full(ex(a), jnp.shape(a)), acc0)
         for _ in S:
             upd = jax.vmap(upd, in_axes=(-1, -1, None), out_axes=-1)
     else:
