@@ -7,20 +7,6 @@ Add `--dask-local N` to run the blocks on a local Dask cluster of N workers.
 import sys
 
 if __name__ == "__main__":
-    import jax
+    from circumnav_jax.studies.sweep_script import main
 
-    jax.config.update("jax_enable_x64", True)
-    from circumnav_jax.studies import sweep_bias
-
-    args = [a for a in sys.argv[1:] if not a.startswith("--")]
-    scheduler = None
-    if "--dask-local" in sys.argv:
-        from distributed import Client, LocalCluster
-
-        n = int(sys.argv[sys.argv.index("--dask-local") + 1])
-        args = [a for a in args if a != str(n)]
-        scheduler = Client(LocalCluster(n_workers=n, threads_per_worker=1, dashboard_address=None))
-    out = args[0] if args else "results/sweep-bias"
-    trials = int(args[1]) if len(args) > 1 else 100
-    s = sweep_bias.run(out, trials=trials, scheduler=scheduler)
-    print(f"sweep-bias: {s['seconds']:.1f} s; report: {out}/report.md")
+    sys.exit(main("sweep_bias", 100, sys.argv[1:]))
