@@ -25,7 +25,7 @@ import numpy as np
 
 from .visibility import wrap_angle
 
-__all__ = ["ControlParams", "default_control_params", "oscillator_gains", "oscillator_step", "rotation",
+__all__ = ["ControlParams", "default_control_params", "oscillator_gains", "oscillator_step",
            "desired_states", "desired_xy", "saturate", "saturate_xy", "formation_control", "formation_control_xy", "yaw_control", "bearing_phase"]
 
 
@@ -62,7 +62,11 @@ def default_control_params(dtype=np.float64) -> ControlParams:
 
 def oscillator_gains(n_live, n_max: int, g):
     """G (n_max,): g for harmonics 1 <= l <= floor(n_live / 2), else 0 (n_live may be traced)."""
-    l = jnp.arange(1, n_max + 1)
+    return _gain(jnp.arange(1, n_max + 1), n_live, g)
+
+
+def _gain(l, n_live, g):
+    """G_l: g for harmonic l <= floor(n_live / 2), else 0 (broadcasting)."""
     return jnp.where(l <= n_live // 2, g, 0.0)
 
 
@@ -78,15 +82,10 @@ def oscillator_step(theta_i, theta_j, alive_j, n_live, params: ControlParams, dt
     d = theta_i - theta_j  # (M,) + A
     coupling = 0.0
     for l in range(1, n_max + 1):
-        G_l = jnp.where(l <= n_live // 2, params.g, 0.0)
+        G_l = _gain(l, n_live, params.g)
         coupling = coupling + G_l / (l * n_live) * jnp.sum(jnp.where(alive_j, jnp.sin(l * d), 0.0), axis=0)
     dtheta = 2.0 * jnp.pi * dt / params.period
     return wrap_angle(theta_i + dtheta + dt * coupling)
-
-
-def rotation(a):
-    c, s = jnp.cos(a), jnp.sin(a)
-    return jnp.stack([jnp.stack([c, -s]), jnp.stack([s, c])])
 
 
 def desired_xy(theta, params: ControlParams, dt: float):
