@@ -45,12 +45,19 @@ def _print_json(obj) -> None:
 
 def _study(name: str, trials: int, seed: int, out: str | None, quick: bool = False,
            chunk_size: int | None = None, float32: bool = False, quiet: bool = False,
-           target_filter: str | None = None) -> dict:
+           target_filter: str | None = None, tuned: str | None = None) -> dict:
     import numpy as np
 
     from .scenario import default_params
 
-    params = default_params(np.float32 if float32 else np.float64)
+    params = base = default_params(np.float32 if float32 else np.float64)
+    adjust = None
+    if tuned is not None:  # a tuned-parameter file: filter values for every study, gains for the closed loop
+        from .tuning import apply_tuned, load_tuned
+
+        t = load_tuned(tuned)
+        params = apply_tuned(t, params)[0]
+        adjust = lambda p, cl: apply_tuned(t, p, cl)  # noqa: E731
     if name == "relative-localization":
         from .studies import relative_localization as rl
 
@@ -69,14 +76,14 @@ def _study(name: str, trials: int, seed: int, out: str | None, quick: bool = Fal
 
         cfg = cn.StudyConfig(trials=trials, seed=seed, chunk_size=chunk_size, dkf=target_filter or "ci_dkf",
                              per_n_trials=4 if quick else 24, progress=False if quiet else None)
-        return cn.main_summary(cn.run(cfg, out_dir=out, params=params))
+        return cn.main_summary(cn.run(cfg, out_dir=out, params=base, adjust=adjust))  # adjust applies the file
     raise ValueError(f"unknown study {name!r}; available: {', '.join(STUDIES)}")
 
 
 def cmd_study(args) -> int:
     _setup(args.float32)
     s = _study(args.name, args.trials, args.seed, args.out, chunk_size=args.chunk_size, float32=args.float32,
-               quiet=args.json, target_filter=args.target_filter)
+               quiet=args.json, target_filter=args.target_filter, tuned=args.params)
     if args.json:
         _print_json(s)
     else:
@@ -239,6 +246,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--float32", action="store_true", help="run in float32 (default float64)")
     s.add_argument("--target-filter", choices=("ci_dkf", "event_dkf"), default=None,
                    help="circumnavigation: the agents' target filter (default ci_dkf; event_dkf is the paper's literal update)")
+    s.add_argument("--params", default=None, metavar="TUNED_JSON",
+                   help="run with the values of a tuned-parameter file from `circumnav tune`")
     s.set_defaults(func=cmd_study)
 
     r = sub.add_parser("reproduce", help="run every study and write the reproduction report")
@@ -268,6 +277,31 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--float32", action="store_true")
     w.set_defaults(func=cmd_sweep)
 
+    t = sub.add_parser("tune", help="gradient-based gain tuning through the closed loop (optax)")
+    t.add_argument("--scenario", default="circumnavigation", help="the tuning scenario (circumnavigation)")
+    t.add_argument("--params", default="kp,kv,k_rho,a,epsilon",
+                   help="comma-separated names to tune (the rest frozen); --list-params shows them")
+    t.add_argument("--list-params", action="store_true", help="print the tunable parameters and exit")
+    t.add_argument("--steps", type=_positive_int, default=200, help="optimiser steps")
+    t.add_argument("--trials", type=_positive_int, default=64, help="trials per step (fresh seeds each step)")
+    t.add_argument("--horizon", type=float, default=60.0, help="simulated seconds per trial (dt 0.1 s)")
+    t.add_argument("--agents", type=_positive_int, default=3, help="swarm size N (G is tuned for this N)")
+    t.add_argument("--optimizer", default="adam", help="an optax optimizer by name (adam, adamw, sgd, lion, ...)")
+    t.add_argument("--lr", type=float, default=0.05, help="learning rate (in the unconstrained coordinates)")
+    t.add_argument("--clip", type=float, default=1.0, help="gradient clipping by global norm (0: none)")
+    t.add_argument("--weights", default="1,1,1,0.01",
+                   help="objective weights radius,spacing,target,effort (m^2, arc m^2, m^2, (m/s^2)^2)")
+    t.add_argument("--sharpness", type=float, default=20.0, help="the smooth saturation surrogate's p")
+    t.add_argument("--validation-trials", type=_positive_int, default=128)
+    t.add_argument("--test-trials", type=_positive_int, default=256)
+    t.add_argument("--eval-every", type=_positive_int, default=20)
+    t.add_argument("--patience", type=_positive_int, default=4, help="validations without improvement before stopping")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--out", default="tuned.json", help="the tuned-parameter file (a checkpoint beside it resumes)")
+    t.add_argument("--json", action="store_true")
+    t.add_argument("--float32", action="store_true")
+    t.set_defaults(func=cmd_tune)
+
     b = sub.add_parser("bench", help="filter and closed-loop throughput vs NumPy and filterpy baselines")
     b.add_argument("--trials", type=_positive_int, default=8192)
     b.add_argument("--steps", type=_positive_int, default=900)
@@ -281,6 +315,46 @@ def build_parser() -> argparse.ArgumentParser:
                    help="trial counts of the closed-loop scaling runs (comma-separated, or 'none')")
     b.set_defaults(func=cmd_bench)
     return p
+
+
+def cmd_tune(args) -> int:
+    if args.list_params:
+        from .tuning import ALIASES, TUNABLE
+
+        for n, t in TUNABLE.items():
+            al = [a for a, b in ALIASES.items() if b == n]
+            print(f"{n:18s} {t.kind:8s} {t.doc}" + (f" (alias {', '.join(al)})" if al else ""))
+        return 0
+    _setup(args.float32)
+    from .tuning import TuneConfig, Weights, canonical_names, tune
+
+    try:
+        w = Weights(*[float(x) for x in args.weights.split(",")])
+    except (TypeError, ValueError):
+        raise ValueError(f"--weights must be four numbers radius,spacing,target,effort, got {args.weights!r}") from None
+    cfg = TuneConfig(names=canonical_names(args.params), scenario=args.scenario, n_agents=args.agents,
+                     horizon_s=args.horizon, steps=args.steps, trials=args.trials, seed=args.seed,
+                     optimizer=args.optimizer, learning_rate=args.lr, clip_norm=args.clip, weights=w,
+                     sharpness=args.sharpness, validation_trials=args.validation_trials, eval_every=args.eval_every,
+                     patience=args.patience, test_trials=args.test_trials,
+                     dtype="float32" if args.float32 else "float64")
+    quiet = args.json or not sys.stderr.isatty()
+    r = tune(cfg, out=args.out, progress=False if quiet else None)
+    if args.json:
+        _print_json({k: r[k] for k in ("heldout_improvement", "heldout_improvement_ci", "seconds", "grad_cost_ratio",
+                                       "grad_step_seconds_median", "forward_seconds_median", "values",
+                                       "default_values", "best_step", "steps_run", "stopped_early")}
+                    | {"evaluation": {k: {m: v[m] for m in ("improvement", "ci", "default", "tuned")}
+                                      for k, v in r["evaluation"].items()}, "out": args.out})
+    else:
+        print(f"tuned {', '.join(f'{k}={v:.4g}' for k, v in r['values'].items())} "
+              f"(defaults {', '.join(f'{k}={v:.4g}' for k, v in r['default_values'].items())})")
+        for k, v in r["evaluation"].items():
+            print(f"  {k:12s} objective {v['default']:.4f} -> {v['tuned']:.4f}: improvement "
+                  f"{100 * v['improvement']:+.1f} % [{100 * v['ci'][0]:+.1f}, {100 * v['ci'][1]:+.1f}]")
+        print(f"{r['steps_run']} steps in {r['seconds']:.1f} s; gradient step {r['grad_step_seconds_median']:.2f} s = "
+              f"{r['grad_cost_ratio']:.2f} x a forward evaluation; written {args.out}")
+    return 0
 
 
 def _positive_int(v: str) -> int:

@@ -212,14 +212,16 @@ def agent_predict(state: AgentState, meas: OwnMeasurements, index, dkf_filter: T
 
 def agent_update(state: AgentState, prior, meas: OwnMeasurements, inbox: Inbox, index, nbr_row,
                  rel_filter: RelativeFilter, dkf_filter: TargetFilter, filt_params, dkfp: DkfParams,
-                 cp: fc.ControlParams, timeout_steps, dt: float):
+                 cp: fc.ControlParams, timeout_steps, dt: float, sharpness=None):
     """Step 4 for agent i (``index``; ``nbr_row``: the slots of its M neighbours), from its own
     data only: relative filters, DKF update, liveness, oscillator, formation and yaw control.
 
     Liveness: a neighbour whose *direct* messages stopped for ``timeout_steps`` leaves the
     control sum u1 (its relative filter is no longer updated); the oscillator and the live
     count N use the freshest phase known through any path (phases are relayed), so a lost
-    link alone does not make two agents claim the same slot.
+    link alone does not make two agents claim the same slot. ``sharpness``: None (the exact
+    saturation, what flies) or the smooth surrogate's p used by the tuning
+    (:func:`formation_control.saturate_xy`).
     """
     rx = inbox.received
     msg = inbox.msg
@@ -251,7 +253,7 @@ def agent_update(state: AgentState, prior, meas: OwnMeasurements, inbox: Inbox, 
     theta_j = _pick(phase_table, nbr_row) + dtheta * _pick(phase_age, nbr_row)  # predicted to now
     alive_j = _pick(known, nbr_row)
     u, u1, u2 = fc.formation_control_xy(state.theta, theta_j, direct & alive_j, dkf[0:2], dkf[2:4], rel[0:2],
-                                        rel[2:4], cp, dt)
+                                        rel[2:4], cp, dt, sharpness)
     theta = fc.oscillator_step(state.theta, theta_j, alive_j, n_live, cp, dt)
     u_psi, _ = fc.yaw_control(meas.psi, dkf[0:2], cp)
     new = AgentState(rel=rel, dkf=dkf, theta=theta, psi=meas.psi, u=u, age=age, phase_table=phase_table,
@@ -349,7 +351,8 @@ def draw_loop_noise(key, scenario: Scenario, params: Params) -> LoopNoise:
 
 def simulate_closed_loop(key, scenario: Scenario, params: Params, cl: ClosedLoopParams,
                          rel_filter: RelativeFilter | None = None, dkf_filter: TargetFilter | None = None,
-                         reduce=None, record=None, record_every: int = 1):
+                         reduce=None, record=None, record_every: int = 1, remat: bool = False,
+                         smooth_saturation: float | None = None):
     """Closed-loop trials, their random numbers drawn step by step inside the loop (memory
     independent of the horizon).
 
@@ -366,6 +369,10 @@ def simulate_closed_loop(key, scenario: Scenario, params: Params, cl: ClosedLoop
         running sums, minima, event times. Only what ``update`` reads is computed.
       record: None, or ``record(view) -> pytree`` stored every ``record_every`` steps (a
         coarse time grid; T must be a multiple of it).
+    Differentiation (gain tuning): ``remat=True`` makes reverse mode store only each step's
+    carry and recompute the step (memory O(T x carry), about 30 % faster here than storing
+    every intermediate); ``smooth_saturation`` p replaces the norm clip s(U, u) by its smooth
+    surrogate (:func:`formation_control.saturate_xy`; None: the exact clip).
     Returns the stacked :class:`LoopRecord` (T, ...) when neither is given, else
     ``(acc, records)`` (acc None without reduce, records None without record); with a
     batch of keys every output has a leading axis B.
@@ -378,12 +385,13 @@ def simulate_closed_loop(key, scenario: Scenario, params: Params, cl: ClosedLoop
         return jax.vmap(lambda k: draw_step_noise(kw, k, scenario, params))(kb)
 
     return _loop(first, block_noise, jnp.shape(kw[0]), scenario, params, cl, rel_filter, dkf_filter, reduce, record,
-                 record_every)
+                 record_every, remat, smooth_saturation)
 
 
 def run_closed_loop(noise: LoopNoise, scenario: Scenario, params: Params, cl: ClosedLoopParams,
                     rel_filter: RelativeFilter | None = None, dkf_filter: TargetFilter | None = None,
-                    reduce=None, record=None, record_every: int = 1):
+                    reduce=None, record=None, record_every: int = 1, remat: bool = False,
+                    smooth_saturation: float | None = None):
     """The loop of :func:`simulate_closed_loop` for one trial on given random numbers (same outputs)."""
     xs = (noise.w, noise.w0, noise.gauss, noise.outlier, noise.mu, noise.stereo[1:], noise.loss)
 
@@ -391,11 +399,11 @@ def run_closed_loop(noise: LoopNoise, scenario: Scenario, params: Params, cl: Cl
         return jax.tree_util.tree_map(lambda a: a[kb], xs)
 
     return _loop((noise.stereo[0], noise.rel0), block_noise, (), scenario, params, cl, rel_filter, dkf_filter,
-                 reduce, record, record_every)
+                 reduce, record, record_every, remat, smooth_saturation)
 
 
 def _loop(first, block_noise, S, scenario: Scenario, params: Params, cl: ClosedLoopParams, rel_filter, dkf_filter,
-          reduce, record, record_every):
+          reduce, record, record_every, remat=False, sharpness=None):
     dtype = jnp.asarray(params.traj.radius).dtype
     dt, T, N = scenario.dt, scenario.n_steps, scenario.n_agents
     rel_filter = rel_filter or modified_kf(dt)
@@ -527,7 +535,7 @@ def _loop(first, block_noise, S, scenario: Scenario, params: Params, cl: ClosedL
                          phase_table=gather_table(msg.phase_table), phase_age=gather_table(msg.phase_age))
         # 4. agents
         ag_new, cmd = agent_update(ag, prior, meas, Inbox(received, nb_msg), index, nbr_row, rel_filter, dkf_filter,
-                                   params.filt, cl.dkf, cl.control, timeout_steps, dt)
+                                   params.filt, cl.dkf, cl.control, timeout_steps, dt, sharpness)
         ag_new = jax.tree_util.tree_map(lambda a, b: jnp.where(alive, a, b), ag_new, ag)
         psi_new = jnp.where(alive, visibility.wrap_angle(psi + cmd.u_psi), psi)
         carry = ((px_new, py_new, vx_new, vy_new), xt_new, psi_new, uwb, ag_new)
@@ -582,13 +590,22 @@ def _loop(first, block_noise, S, scenario: Scenario, params: Params, cl: ClosedL
             acc = upd(acc, view(), k)
         return (carry, acc), view
 
+    def one_carry(c, x):
+        return one(c, x)[0]
+
+    if remat:  # reverse mode stores only each step's carry and recomputes the step
+        one_carry = jax.checkpoint(one_carry)
+
     def block(c, b):
         kb = b * K + jnp.arange(K)
         nz = block_noise(kb)
-        c, _ = jax.lax.scan(lambda c, x: (one(c, x)[0], None), c,
+        if rec is None:  # one copy of the step in the program (half the compile time)
+            c, _ = jax.lax.scan(lambda c, x: (one_carry(c, x), None), c, (kb, nz))
+            return c, None
+        c, _ = jax.lax.scan(lambda c, x: (one_carry(c, x), None), c,
                             jax.tree_util.tree_map(lambda a: a[:-1], (kb, nz)))
         c, view = one(c, jax.tree_util.tree_map(lambda a: a[-1], (kb, nz)))
-        return c, (rec(view()) if rec is not None else None)
+        return c, rec(view())
 
     (_, acc), recs = jax.lax.scan(block, (carry0, acc0), jnp.arange(T // K))
     if full_record:

@@ -103,12 +103,22 @@ def desired_states(theta, params: ControlParams, dt: float):
     return jnp.stack([px, py], -1), jnp.stack([vx, vy], -1)
 
 
-def saturate_xy(U, ux, uy):
-    """s(U, u) on the components of u (any shape), with s(U, 0) = 0 (safe gradient at 0)."""
+def saturate_xy(U, ux, uy, sharpness=None):
+    """s(U, u) on the components of u (any shape), with s(U, 0) = 0 (safe gradient at 0).
+
+    ``sharpness`` p (None: the exact clip, which is what flies): the smooth surrogate used for
+    gradient-based tuning, s_p(U, u) = (1 + (||u|| / U)^p)^(-1/p) u, a smooth norm clip that is
+    infinitely differentiable for p >= 2 and tends to s(U, u) as p -> inf; its largest
+    deviation is at ||u|| = U, a factor 2^(-1/p) (p = 20: 3.4 %).
+    """
     n2 = ux * ux + uy * uy
     pos = n2 > 0
-    n = jnp.sqrt(jnp.where(pos, n2, 1.0))
-    f = jnp.where(pos, jnp.minimum(U, n) / n, 0.0)
+    if sharpness is None:
+        n = jnp.sqrt(jnp.where(pos, n2, 1.0))
+        f = jnp.where(pos, jnp.minimum(U, n) / n, 0.0)
+    else:  # exp(-softplus(p/2 log(n^2/U^2)) / p), in logs: no overflow for large ||u|| / U
+        z = 0.5 * sharpness * jnp.log(jnp.where(pos, n2, 1.0) / (U * U))
+        f = jnp.where(pos, jnp.exp(-jnp.logaddexp(0.0, z) / sharpness), 1.0)
     return f * ux, f * uy
 
 
@@ -117,7 +127,8 @@ def saturate(U, u):
     return jnp.stack(saturate_xy(U, u[..., 0], u[..., 1]), -1)
 
 
-def formation_control_xy(theta_i, theta_j, alive_j, p_i0, v_i0, p_ij, v_ij, params: ControlParams, dt: float):
+def formation_control_xy(theta_i, theta_j, alive_j, p_i0, v_i0, p_ij, v_ij, params: ControlParams, dt: float,
+                         sharpness=None):
     """eq:formationtrackingcontrol for agent i on components (the implementation).
 
     Args:
@@ -125,6 +136,7 @@ def formation_control_xy(theta_i, theta_j, alive_j, p_i0, v_i0, p_ij, v_ij, para
         counted as live.
       p_i0, v_i0: pairs (x, y) of shape A, the DKF's estimate of the relative state to the target.
       p_ij, v_ij: pairs of shape (M,) + A, the relative filters' estimates to each neighbour.
+      sharpness: None (the exact saturation) or the smooth surrogate's p (:func:`saturate_xy`).
     Returns:
       pairs (u, u1 before saturation, u2 before saturation).
     """
@@ -141,7 +153,7 @@ def formation_control_xy(theta_i, theta_j, alive_j, p_i0, v_i0, p_ij, v_ij, para
     dtheta = 2.0 * jnp.pi * dt / params.period
     c, s = jnp.cos(dtheta) - 1.0, jnp.sin(dtheta)
     ffx, ffy = (c * vsx - s * vsy) / dt, (s * vsx + c * vsy) / dt
-    s1, s2 = saturate_xy(params.u1_max, *u1), saturate_xy(params.u2_max, *u2)
+    s1, s2 = saturate_xy(params.u1_max, *u1, sharpness), saturate_xy(params.u2_max, *u2, sharpness)
     return (s1[0] + s2[0] + ffx, s1[1] + s2[1] + ffy), u1, u2
 
 

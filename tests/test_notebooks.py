@@ -19,7 +19,7 @@ import pytest
 from nbclient import NotebookClient
 
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
-NAMES = ("bias_study.ipynb", "sweeps.ipynb")
+NAMES = ("bias_study.ipynb", "sweeps.ipynb", "tuning.ipynb")
 CELL_TIMEOUT_S = 600  # per cell; each notebook takes ~30-40 s of CPU at the sizes below
 ALLOWED_IMPORTS = {"circumnav_jax", "numpy", "matplotlib", "xarray", "jax"}
 SHORT = dict(N_STEPS=200, BURN_IN_S=5.0)  # the short Scenario of tests/test_sweep.py
@@ -134,3 +134,16 @@ def test_sweeps_notebook_runs(this_python_kernel, tmp_path):
     np.testing.assert_array_equal(ds["a"].values, [0.01, 0.3])
     assert _pngs(nb) >= 3  # RMSE heatmaps, radial-bias heatmaps, lines with CI bands
     assert sorted(p.name for p in tmp_path.iterdir()) == ["store"]  # nothing written beside the given directory
+
+
+def test_tuning_notebook_runs(this_python_kernel, tmp_path):
+    out = tmp_path / "out"
+    nb = _execute("tuning.ipynb", dict(NAMES="kp,kv", STEPS=3, TRIALS=2, HORIZON_S=2.0, VALIDATION_TRIALS=2,
+                                       TEST_TRIALS=2, EVAL_EVERY=2, SEED=1, OUT_DIR=str(out)), tmp_path)
+    t = json.loads((out / "tuned.json").read_text())
+    assert set(t["values"]) == {"kp", "kv"} and t["steps_run"] == 3 and t["config"]["seed"] == 1
+    assert set(t["evaluation"]) == {"held-out", "noise-x2", "failure", "packet-loss"}
+    text = _text(nb)
+    for k, e in t["evaluation"].items():  # the printed table shows the measured numbers
+        assert f"{k:12s} J {e['default']:.4f} -> {e['tuned']:.4f}: {100 * e['improvement']:+.1f} %" in text
+    assert _pngs(nb) >= 3  # loss curve, improvements with CIs, the objective's terms

@@ -197,8 +197,11 @@ def _summary(res: dict, has_failure: bool) -> dict:
 
 
 def run(config: StudyConfig = StudyConfig(), out_dir: str | None = None, scenario: Scenario | None = None,
-        params: Params | None = None, figures: bool = True) -> dict:
+        params: Params | None = None, figures: bool = True, adjust=None) -> dict:
+    """Run the study; ``adjust(params, cl) -> (params, cl)`` changes every run's arguments
+    (e.g. :func:`circumnav_jax.tuning.apply_tuned` with a tuned-parameter file)."""
     t0 = time.perf_counter()
+    adjust = adjust or (lambda p, c: (p, c))
     params = params or default_params()
     sc3 = scenario or default_scenario(3)
     if sc3.n_agents != 3:
@@ -221,8 +224,8 @@ def run(config: StudyConfig = StudyConfig(), out_dir: str | None = None, scenari
     runs, raw = {}, {}
     compiled = compile_trials(trial3, 2, chunk, batched=True)
     for i, (name, fail_slot) in enumerate((("failure", 1), ("no_failure", None))):
-        cl = scenario_params(3, fail_slot, params, dtype, n_slots=3)
-        res = run_trials(trial3, jax.random.fold_in(key, i), config.trials, params, cl, compiled=compiled,
+        p_run, cl = adjust(params, scenario_params(3, fail_slot, params, dtype, n_slots=3))
+        res = run_trials(trial3, jax.random.fold_in(key, i), config.trials, p_run, cl, compiled=compiled,
                          desc=f"circumnavigation/{name}", progress=config.progress)
         runs[name] = _summary(res, fail_slot is not None)
         raw[name] = res
@@ -230,8 +233,8 @@ def run(config: StudyConfig = StudyConfig(), out_dir: str | None = None, scenari
     if config.per_n_trials > 0:
         compiled8 = compile_trials(trial8, 2, chunk, batched=True)
         for n_present in range(2, N_SLOTS + 1):
-            cl = scenario_params(n_present, None, params, dtype)
-            res = run_trials(trial8, jax.random.fold_in(key, 100 + n_present), config.per_n_trials, params, cl,
+            p_run, cl = adjust(params, scenario_params(n_present, None, params, dtype))
+            res = run_trials(trial8, jax.random.fold_in(key, 100 + n_present), config.per_n_trials, p_run, cl,
                              compiled=compiled8, desc=f"circumnavigation/N={n_present}", progress=config.progress)
             per_n[str(n_present)] = _summary(res, False)
             raw[f"n{n_present}"] = res
@@ -240,7 +243,8 @@ def run(config: StudyConfig = StudyConfig(), out_dir: str | None = None, scenari
     summary = {
         "study": "circumnavigation", "trials": int(config.trials), "seed": int(config.seed),
         "dtype": str(dtype), "target_filter": config.dkf,
-        "control": {k: float(v) for k, v in scenario_params(3, 1, params, dtype, 3).control._asdict().items()},
+        "control": {k: float(v) for k, v in adjust(params, scenario_params(3, 1, params, dtype, 3))[1].control._asdict().items()},
+        "filter_a": float(adjust(params, scenario_params(3, 1, params, dtype, 3))[0].filt.a),
         **{k: f[k] for k in ("radius_rms", "spacing_err_deg", "reform_seconds", "target_rmse", "min_separation",
                              "success_rate", "control_effort")},
         "failure": f, "no_failure": runs["no_failure"], "per_n": per_n,
