@@ -22,9 +22,10 @@ import os
 import sys
 import time
 
-STUDIES = ("relative-localization", "dkf-occlusion", "circumnavigation")
-REPRODUCE_TRIALS = {"relative-localization": (1000, 100), "dkf-occlusion": (1000, 100), "circumnavigation": (200, 20)}
-"""Trials per study in ``circumnav reproduce`` (full, --quick)."""
+STUDIES = ("relative-localization", "dkf-occlusion", "circumnavigation", "real-uwb")
+REPRODUCE_TRIALS = {"relative-localization": (1000, 100), "dkf-occlusion": (1000, 100), "circumnavigation": (200, 20),
+                    "real-uwb": (50, 10)}
+"""Trials per study in ``circumnav reproduce`` (full, --quick); for real-uwb the number of VIO-noise seeds."""
 SWEEP_STUDIES = ("relative-localization", "dkf-occlusion", "circumnavigation")
 
 
@@ -77,6 +78,11 @@ def _study(name: str, trials: int, seed: int, out: str | None, quick: bool = Fal
         cfg = cn.StudyConfig(trials=trials, seed=seed, chunk_size=chunk_size, dkf=target_filter or "ci_dkf",
                              per_n_trials=4 if quick else 24, progress=False if quiet else None)
         return cn.main_summary(cn.run(cfg, out_dir=out, params=base, adjust=adjust))  # adjust applies the file
+    if name == "real-uwb":
+        from .studies import real_uwb as ru
+
+        cfg = ru.StudyConfig(seeds=trials, seed=seed, chunk_size=chunk_size or 50)  # trials = VIO-noise seeds
+        return ru.main_summary(ru.run(cfg, out_dir=out, params=params))
     raise ValueError(f"unknown study {name!r}; available: {', '.join(STUDIES)}")
 
 
@@ -111,6 +117,9 @@ def _print_human(name, s, out):
               f"min separation {s['min_separation']:.2f} m, success {100 * s['success_rate']:.1f} %")
         for n, v in s["per_n"].items():
             print(f"  N = {n}: spacing error {v['spacing_err_deg']:.1f} deg, radius RMS {v['radius_rms']:.3f} m")
+    if "fixed_period_usable_updates" in s:  # real-uwb: per drone pair, RMSE whole run / steady
+        for pair, v in s["pairs"].items():
+            print(f"  {pair}: " + ", ".join(f"{m} {v['rmse'][m]:.2f}/{v['rmse_steady'][m]:.2f}" for m in v["rmse"]))
     if out:
         print(f"report: {os.path.join(out, 'report.md')}")
 
