@@ -288,7 +288,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     t = sub.add_parser("tune", help="gradient-based gain tuning through the closed loop (optax)")
     t.add_argument("--scenario", default="circumnavigation", help="the tuning scenario (circumnavigation)")
-    t.add_argument("--params", default="kp,kv,k_rho,a,epsilon",
+    t.add_argument("--params", default="kp,kv,k_rho,g,U1,U2,a",
                    help="comma-separated names to tune (the rest frozen); --list-params shows them")
     t.add_argument("--list-params", action="store_true", help="print the tunable parameters and exit")
     t.add_argument("--steps", type=_positive_int, default=200, help="optimiser steps")
@@ -305,6 +305,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--test-trials", type=_positive_int, default=256)
     t.add_argument("--eval-every", type=_positive_int, default=20)
     t.add_argument("--patience", type=_positive_int, default=4, help="validations without improvement before stopping")
+    t.add_argument("--target-filter", choices=("ci_dkf", "event_dkf"), default="ci_dkf",
+                   help="the agents' target filter (event_dkf, the paper's, is the one with epsilon)")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--out", default="tuned.json", help="the tuned-parameter file (a checkpoint beside it resumes)")
     t.add_argument("--json", action="store_true")
@@ -346,12 +348,12 @@ def cmd_tune(args) -> int:
                      optimizer=args.optimizer, learning_rate=args.lr, clip_norm=args.clip, weights=w,
                      sharpness=args.sharpness, validation_trials=args.validation_trials, eval_every=args.eval_every,
                      patience=args.patience, test_trials=args.test_trials,
-                     dtype="float32" if args.float32 else "float64")
+                     dtype="float32" if args.float32 else "float64", target_filter=args.target_filter)
     quiet = args.json or not sys.stderr.isatty()
     r = tune(cfg, out=args.out, progress=False if quiet else None)
     if args.json:
         _print_json({k: r[k] for k in ("heldout_improvement", "heldout_improvement_ci", "seconds", "grad_cost_ratio",
-                                       "grad_step_seconds_median", "forward_seconds_median", "values",
+                                       "grad_step_seconds_median", "forward_seconds_median", "compile_seconds", "values",
                                        "default_values", "best_step", "steps_run", "stopped_early")}
                     | {"evaluation": {k: {m: v[m] for m in ("improvement", "ci", "default", "tuned")}
                                       for k, v in r["evaluation"].items()}, "out": args.out})

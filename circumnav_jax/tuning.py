@@ -27,6 +27,10 @@ Where the loop is not differentiable:
   surrogate so the gap is measured, and held-out results use the exact loss.
 Reverse mode stores one carry a step (``remat``): memory O(T x trials x carry).
 
+Two parameters have no pathwise gradient in the default loop: k_psi (yaw acts only through
+visibility) and epsilon (the default covariance-intersection DKF does not use it; tune it
+with ``target_filter="event_dkf"``, the paper's DKF).
+
 Parameters (:data:`TUNABLE`) are tuned through unconstrained coordinates z: log for
 positive gains and scalings (v = v0 exp(z)), logit for (0, 1) (v = sigmoid(z)); any subset
 is tuned, the rest frozen at the scenario's values.
@@ -74,7 +78,9 @@ TUNABLE = {
     "U2": Tunable(("cl", "control", "u2_max"), "positive", "saturation bound U2 of u2 (m/s^2)"),
     "g": Tunable(("cl", "control", "g"), "positive", "oscillator coupling G_l for this swarm size"),
     "a": Tunable(("params", "filt", "a"), "unit", "tanh rate a of the modified KF, in (0, 1)"),
-    "epsilon": Tunable(("cl", "dkf", "epsilon"), "unit", "DKF consensus gain epsilon, in (0, 1)"),
+    "epsilon": Tunable(("cl", "dkf", "epsilon"), "unit",
+                       "DKF consensus gain epsilon, in (0, 1) (used by the paper's DKF, --target-filter event_dkf; "
+                       "the default covariance-intersection DKF has no epsilon)"),
     "q_scale": Tunable(("params", "filt", "q"), "scale", "factor on the relative filters' process noise Q"),
     "sigma_star_scale": Tunable(("params", "filt", "sigma_star"), "scale",
                                 "factor on the relative filters' measurement-noise sigmas sigma*"),
@@ -218,7 +224,7 @@ def objective_reduce(rho, dtype):
 class TuneConfig:
     """Everything that determines a tuning run's numbers (its fingerprint)."""
 
-    names: tuple = ("kp", "kv", "k_rho", "a", "epsilon")
+    names: tuple = ("kp", "kv", "k_rho", "g", "U1", "U2", "a")
     scenario: str = "circumnavigation"
     n_agents: int = 3
     horizon_s: float = 60.0
@@ -235,6 +241,7 @@ class TuneConfig:
     patience: int = 4
     test_trials: int = 256
     dtype: str = "float64"
+    target_filter: str = "ci_dkf"
 
     def fingerprint(self) -> str:
         d = dataclasses.asdict(self)
@@ -266,8 +273,8 @@ class Tuner:
     """
 
     def __init__(self, prob: Problem, names, trials: int, weights: Weights = Weights(), sharpness: float | None = 20.0,
-                 remat: bool = True, devices=None):
-        from .event_triggered_dkf import ci_dkf
+                 remat: bool = True, devices=None, target_filter: str = "ci_dkf"):
+        from .studies.circumnavigation import DKF
 
         self.problem, self.names, self.trials = prob, canonical_names(names), int(trials)
         self.weights, self.sharpness = Weights(*weights), sharpness
@@ -281,7 +288,9 @@ class Tuner:
         devices = list(devices) if devices is not None else jax.devices()
         self.n_devices = len(devices) if (len(devices) > 1 and self.trials % len(devices) == 0) else 1
         dt = prob.scenario.dt
-        dkf = ci_dkf(dt)
+        if target_filter not in DKF:
+            raise ValueError(f"unknown target filter {target_filter!r}; choose from {', '.join(DKF)}")
+        dkf = DKF[target_filter](dt)
         sc = prob.scenario
         T = sc.n_steps
         w = jnp.asarray(self.weights, self.dtype)
@@ -374,6 +383,20 @@ class Tuner:
         terms = np.concatenate([np.asarray(o[1]) for o in out])
         return loss, terms
 
+    def warm_up(self, z=None):
+        """Compile the gradient and both forward evaluations at once, in threads (XLA compiles
+        outside the GIL: on 2 cores the forward compiles hide behind the gradient's)."""
+        from concurrent.futures import ThreadPoolExecutor
+
+        z = self.z0() if z is None else z
+        key = jax.random.PRNGKey(0)
+        keys = jax.random.split(key, self.trials)
+        jobs = (lambda: self.loss_and_grad(z, keys), lambda: self.evaluate(z, key, self.trials, smooth=True),
+                lambda: self.evaluate(z, key, self.trials, smooth=False))
+        with ThreadPoolExecutor(len(jobs)) as ex:
+            for f in [ex.submit(j) for j in jobs]:
+                f.result()
+
     def loss_and_grad(self, z, keys, args=None):
         """Mean surrogate loss over ``keys`` (the tuner's batch), its gradient in z, per-trial terms."""
         args = self.problem.args if args is None else args
@@ -451,7 +474,7 @@ def tune(cfg: TuneConfig, out: str | None = None, progress: bool | None = None, 
     dtype = np.dtype(cfg.dtype)
     prob = problem(cfg.scenario, cfg.horizon_s, cfg.n_agents, dtype=dtype)
     if tuner is None:
-        tuner = Tuner(prob, cfg.names, cfg.trials, cfg.weights, cfg.sharpness)
+        tuner = Tuner(prob, cfg.names, cfg.trials, cfg.weights, cfg.sharpness, target_filter=cfg.target_filter)
     if cfg.steps < 1 or cfg.eval_every < 1:
         raise ValueError(f"steps and eval_every must be >= 1, got {cfg.steps}, {cfg.eval_every}")
     opt = _optimizer(cfg)
@@ -476,8 +499,7 @@ def tune(cfg: TuneConfig, out: str | None = None, progress: bool | None = None, 
     def validate(step, z):
         t0 = time.perf_counter()
         loss, _ = tuner.evaluate(z, k_val, cfg.validation_trials, smooth=True)
-        if step > start:  # warm: the cost of one forward evaluation of a batch
-            hist["forward_seconds"].append((time.perf_counter() - t0) / (cfg.validation_trials // cfg.trials))
+        hist["forward_seconds"].append((time.perf_counter() - t0) / (cfg.validation_trials // cfg.trials))
         v = float(np.mean(loss))
         hist["val_step"].append(step)
         hist["val_loss"].append(v)
@@ -487,8 +509,11 @@ def tune(cfg: TuneConfig, out: str | None = None, progress: bool | None = None, 
             best["bad"] += 1
         return v
 
+    t0 = time.perf_counter()
+    tuner.warm_up(z)
+    compile_s = time.perf_counter() - t0
     if start == 0:
-        validate(0, z)  # compiles the forward; the defaults' validation loss
+        validate(0, z)  # the defaults' validation loss
     stopped_early = False
     bar = tqdm(total=cfg.steps, initial=start, desc="tune", disable=progress is False, leave=False)
     step = start
@@ -501,8 +526,7 @@ def tune(cfg: TuneConfig, out: str | None = None, progress: bool | None = None, 
                                      f"lower the learning rate or check the parameters {tuner.values(z)}")
         zj, opt_state = update(jnp.asarray(z), jnp.asarray(g), opt_state)
         z = np.asarray(zj)
-        if step > start + 1:  # warm
-            hist["grad_seconds"].append(time.perf_counter() - t0)
+        hist["grad_seconds"].append(time.perf_counter() - t0)
         hist["step"].append(step)
         hist["loss"].append(loss)
         hist["grad_norm"].append(float(np.linalg.norm(g)))
@@ -550,7 +574,7 @@ def tune(cfg: TuneConfig, out: str | None = None, progress: bool | None = None, 
         "evaluation": evals,
         "seconds": time.perf_counter() - t_start,
         "grad_cost_ratio": grad_s / fwd_s,
-        "grad_step_seconds_median": grad_s, "forward_seconds_median": fwd_s,
+        "grad_step_seconds_median": grad_s, "forward_seconds_median": fwd_s, "compile_seconds": compile_s,
         "best_step": best["step"], "steps_run": step, "stopped_early": stopped_early, "resumed_from": start,
         "loss_curve": {k: hist[k] for k in ("step", "loss", "grad_norm", "val_step", "val_loss")},
         "config": {**dataclasses.asdict(cfg), "weights": dict(cfg.weights._asdict())},
