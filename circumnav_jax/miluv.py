@@ -1,6 +1,6 @@
 """Loader for the real MILUV sample (UWB two-way ranges between quadrotors, motion capture).
 
-The files are read as they are shipped in ``../shared/data/miluv`` (see its PROVENANCE.md):
+The files are read as they are shipped (``circumnav_jax/data/miluv``, a copy of ``../shared/data/miluv``; see its PROVENANCE.md):
 
 * ``<experiment>/<drone>/uwb_range.csv``: one ranging event a row. Used columns:
   ``timestamp`` (s), ``range`` (calibrated, m), ``range_raw`` (m), ``from_id``, ``to_id``
@@ -44,8 +44,10 @@ __all__ = [
     "quaternion_to_rotation", "interpolate_pose", "tag_positions",
 ]
 
-DEFAULT_DATA_DIR = "../shared/data/miluv"
-"""The data folder, relative to the repository root (override: argument or $CIRCUMNAV_MILUV_DIR)."""
+DEFAULT_DATA_DIR = str(Path(__file__).resolve().parent / "data" / "miluv")
+"""The data folder: the copy of the sample shipped inside the package (circumnav_jax/data/miluv,
+identical to ../shared/data/miluv, PROVENANCE.md beside it), so an installed package finds it
+(override: argument or $CIRCUMNAV_MILUV_DIR)."""
 DEFAULT_EXPERIMENT = "cirObstacles_3_random_0"
 DATA_DIR_ENV = "CIRCUMNAV_MILUV_DIR"
 ANCHOR_IDS = frozenset(range(6))
@@ -289,7 +291,7 @@ def load_experiment(data_dir: str | os.PathLike | None = None, experiment: str =
     """Read tags.yaml, timeshift.yaml and every drone's mocap.csv and uwb_range.csv.
 
     Args:
-      data_dir: the MILUV folder (default: $CIRCUMNAV_MILUV_DIR or ../shared/data/miluv,
+      data_dir: the MILUV folder (default: $CIRCUMNAV_MILUV_DIR or the packaged copy,
         relative paths from the repository root).
       experiment: the experiment sub-folder.
     Returns:

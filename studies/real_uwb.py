@@ -2,7 +2,7 @@
 
 Edit the configuration below and run `python studies/real_uwb.py`; it is the same as
 `circumnav study real-uwb --trials 50 --seed 0 --out results/real-uwb` (trials = VIO-noise
-seeds). The data folder defaults to ../shared/data/miluv from the repository root; set
+seeds). The data folder defaults to the packaged copy circumnav_jax/data/miluv; set
 CIRCUMNAV_MILUV_DIR to use another copy.
 """
 

@@ -13,7 +13,6 @@ from circumnav_jax import miluv
 DATA = miluv.resolve_data_dir()
 EXP = miluv.DEFAULT_EXPERIMENT
 DRONES = ("ifo001", "ifo002", "ifo003")
-pytestmark = pytest.mark.skipif(not (DATA / "tags.yaml").is_file(), reason=f"MILUV sample not found at {DATA}")
 
 
 def _copy_data(tmp_path):

@@ -121,7 +121,7 @@ VARIANTS = {
 class StudyConfig(NamedTuple):
     seeds: int = 50
     seed: int = 0
-    data_dir: str | None = None  # default: $CIRCUMNAV_MILUV_DIR or ../shared/data/miluv (from the repo root)
+    data_dir: str | None = None  # default: $CIRCUMNAV_MILUV_DIR or the packaged copy (circumnav_jax/data/miluv)
     experiment: str = miluv.DEFAULT_EXPERIMENT
     period: float = 0.1  # VIO / evaluation period, and the period the filter parameters are given for
     burn_in_s: float = 30.0

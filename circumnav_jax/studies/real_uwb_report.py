@@ -252,7 +252,7 @@ def write_report(out_dir, s) -> str:
     for f in s.get("figures", []):
         lines.append(f"![{f}]({f})")
     lines += ["", f"Reproduce: `circumnav study real-uwb --trials {s['seeds']} --seed {s['seed']} --out DIR` "
-              f"(data folder: `$CIRCUMNAV_MILUV_DIR`, default `../shared/data/miluv` from the repository root).", ""]
+              f"(data folder: `$CIRCUMNAV_MILUV_DIR`, default the packaged copy `circumnav_jax/data/miluv`).", ""]
     path = os.path.join(out_dir, "report.md")
     with open(path, "w") as f:
         f.write("\n".join(lines))
