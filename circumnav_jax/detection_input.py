@@ -162,7 +162,11 @@ def decode_binary(data: Any, stats: DecodeStats | None = None) -> Detection | No
     _, _, cid, t, u, v, depth, conf, crc = _BIN.unpack(data)
     if zlib.crc32(data[:-4]) != crc:
         return _reject(stats, "bad_crc")
-    det = Detection(u, v, depth, conf, t, cid)
+    return _accept(Detection(u, v, depth, conf, t, cid), stats)
+
+
+def _accept(det: Detection, stats):
+    """A decoded detection if it is valid (counted as ok), else None with the reason counted."""
     reason = validate_detection(det)
     if reason is not None:
         return _reject(stats, reason)
@@ -213,13 +217,7 @@ def decode_json(text: Any, stats: DecodeStats | None = None) -> Detection | None
         t, u, v, depth, conf = (float(x) for x in values)
     except OverflowError:
         return _reject(stats, "not_finite")
-    det = Detection(u, v, depth, conf, t, cid)
-    reason = validate_detection(det)
-    if reason is not None:
-        return _reject(stats, reason)
-    if stats is not None:
-        stats.ok += 1
-    return det
+    return _accept(Detection(u, v, depth, conf, t, cid), stats)
 
 
 def is_fresh(det: Detection | None, now_s: float, max_age_s: float = 0.2, min_confidence: float = 0.5,

@@ -109,15 +109,23 @@ def canonical_names(names) -> tuple:
 
 
 def _get(args, path):
-    for p in path:
-        args = getattr(args, p)
-    return args
+    from .sweep import _nested
+
+    return _nested(path)[0](args)
 
 
 def _put(args, path, v):
-    if len(path) == 1:
-        return args._replace(**{path[0]: v})
-    return args._replace(**{path[0]: _put(getattr(args, path[0]), path[1:], v)})
+    from .sweep import _nested
+
+    return _nested(path)[1](args, v)
+
+
+def _constrain(kind: str, z, base, xp):
+    """The value of a tunable at unconstrained z (NumPy or jax.numpy ``xp``): sigmoid(z) for
+    "unit", base exp(z) for "positive", the factor exp(z) for "scale"."""
+    if kind == "unit":
+        return jax.nn.sigmoid(z) if xp is jnp else 1 / (1 + np.exp(-z))
+    return (base if kind == "positive" else 1.0) * xp.exp(z)
 
 
 class Weights(NamedTuple):
@@ -343,27 +351,15 @@ class Tuner:
     def values(self, z) -> dict:
         """{name: value} at z (scales: the factor; others: the parameter)."""
         z = np.asarray(z, np.float64)
-        out = {}
-        for i, n in enumerate(self.names):
-            k = TUNABLE[n].kind
-            if k == "unit":
-                out[n] = float(1 / (1 + np.exp(-z[i])))
-            elif k == "positive":
-                out[n] = float(self.base[n] * np.exp(z[i]))
-            else:
-                out[n] = float(np.exp(z[i]))
-        return out
+        return {n: float(_constrain(TUNABLE[n].kind, z[i], self.base[n], np)) for i, n in enumerate(self.names)}
 
     def apply(self, z, args):
         """args with the tuned names set from z (traceable)."""
         for i, n in enumerate(self.names):
             t = TUNABLE[n]
-            if t.kind == "unit":
-                v = jax.nn.sigmoid(z[i])
-            elif t.kind == "positive":
-                v = self.base[n] * jnp.exp(z[i])
-            else:
-                v = jnp.asarray(_get(args, t.path)) * jnp.exp(z[i])
+            v = _constrain(t.kind, z[i], self.base[n], jnp)
+            if t.kind == "scale":
+                v = jnp.asarray(_get(args, t.path)) * v
             args = _put(args, t.path, jnp.asarray(v, self.dtype))
         return args
 

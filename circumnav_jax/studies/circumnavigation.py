@@ -240,11 +240,12 @@ def run(config: StudyConfig = StudyConfig(), out_dir: str | None = None, scenari
             raw[f"n{n_present}"] = res
     seconds = time.perf_counter() - t0
     f = runs["failure"]
+    main_params, main_cl = adjust(params, scenario_params(3, 1, params, dtype, 3))
     summary = {
         "study": "circumnavigation", "trials": int(config.trials), "seed": int(config.seed),
         "dtype": str(dtype), "target_filter": config.dkf,
-        "control": {k: float(v) for k, v in adjust(params, scenario_params(3, 1, params, dtype, 3))[1].control._asdict().items()},
-        "filter_a": float(adjust(params, scenario_params(3, 1, params, dtype, 3))[0].filt.a),
+        "control": {k: float(v) for k, v in main_cl.control._asdict().items()},
+        "filter_a": float(main_params.filt.a),
         **{k: f[k] for k in ("radius_rms", "spacing_err_deg", "reform_seconds", "target_rmse", "min_separation",
                              "success_rate", "control_effort")},
         "failure": f, "no_failure": runs["no_failure"], "per_n": per_n,
