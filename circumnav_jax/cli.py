@@ -241,6 +241,67 @@ def cmd_bench(args) -> int:
     return 0
 
 
+def cmd_export(args) -> int:
+    _setup(False)
+    from .export import export_agent
+
+    tuned = None
+    if args.params:
+        from .tuning import load_tuned
+        tuned = load_tuned(args.params)
+    m = export_agent(args.out, args.agents, tuned=tuned, tuned_path=args.params, rel_filter=args.rel_filter,
+                     target_filter=args.target_filter)
+    if args.json:
+        _print_json({"out": args.out, "n_agents": m["n_agents"], "param_hash": m["param_hash"],
+                     "functions": {k: v["sha256"] for k, v in m["functions"].items()},
+                     "rel_filter": m["rel_filter"], "target_filter": m["target_filter"]})
+    else:
+        print(f"exported init, step_a, step_b for {m['n_agents']} agents ({m['rel_filter']}, {m['target_filter']}; "
+              f"params {m['param_hash'][:12]}) -> {args.out}/manifest.json")
+    return 0
+
+
+def cmd_sitl(args) -> int:
+    _setup(False)
+    from .sitl import run_sitl
+
+    fail = None if args.no_failure else args.fail_slot
+    r = run_sitl(args.agents, args.duration, fail_slot=fail, fail_at_s=args.fail_at, seed=args.seed,
+                 out_dir=args.out, tuned_path=args.params, progress=not args.json and sys.stderr.isatty())
+    if args.json:
+        _print_json({k: r[k] for k in ("radius_rms", "spacing_err_deg", "spacing_tail_max_deg", "reform_seconds",
+                                       "min_sep", "step_latency_p99_ms", "jitter_p99_ms", "overruns",
+                                       "failsafe_events", "handshake", "bounds", "seconds", "out_dir")})
+    else:
+        print(f"SITL {args.agents} agents, {args.duration:g} s: radius RMS {r['radius_rms']:.3f} m, spacing "
+              f"{r['spacing_err_deg']:.2f} deg (last 10 s max {r['spacing_tail_max_deg']:.2f}), re-formed in "
+              f"{r['reform_seconds']} s; step latency p99 {r['step_latency_p99_ms']:.3f} ms, jitter p99 "
+              f"{r['jitter_p99_ms']:.3f} ms; {len(r['failsafe_events'])} failsafe events -> {args.out}/report.md")
+    return 0
+
+
+def cmd_replay(args) -> int:
+    _setup(False)
+    from circumnav_onboard.replay import compare_variant, replay
+
+    r = replay(args.log, args.artifacts)
+    out = {k: v for k, v in r.items() if k != "header"}
+    if args.variant:
+        out["variant"] = compare_variant(args.log, args.variant, args.artifacts)
+    if args.json:
+        _print_json(out)
+    else:
+        print(f"{args.log}: {sum(r['calls'].values())} calls replayed "
+              f"({', '.join(f'{k} {v}' for k, v in r['calls'].items())}): "
+              + ("outputs identical bit for bit" if r["identical"] else f"{r['mismatches']} MISMATCHES"))
+        if args.variant:
+            v = out["variant"]
+            print(f"variant {v['variant_filters']} vs flown {v['flown_filters']} over {v['steps']} steps: "
+                  f"command RMS difference {v['u_rms_diff']:.4f} m/s^2, target estimate "
+                  f"{v['target_estimate_rms_diff_m']:.4f} m")
+    return 0 if r["identical"] else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="circumnav", description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -325,6 +386,34 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--scaling", default="100,1000,10000,100000",
                    help="trial counts of the closed-loop scaling runs (comma-separated, or 'none')")
     b.set_defaults(func=cmd_bench)
+
+    e = sub.add_parser("export", help="serialise one agent's step functions (jax.export) for the onboard runtime")
+    e.add_argument("--params", default=None, help="a tuned-parameter file (circumnav tune)")
+    e.add_argument("--agents", type=_positive_int, default=3)
+    e.add_argument("--out", default="artifacts")
+    e.add_argument("--rel-filter", default="modified_kf", choices=["modified_kf", "classical_kf", "bias_compensated_kf"])
+    e.add_argument("--target-filter", default="ci_dkf", choices=["ci_dkf", "event_dkf", "always_fuse_dkf", "local_kf"])
+    e.add_argument("--json", action="store_true")
+    e.set_defaults(func=cmd_export)
+
+    si = sub.add_parser("sitl", help="software-in-the-loop: onboard runtimes flying PX4-like test vehicles")
+    si.add_argument("--agents", type=_positive_int, default=3)
+    si.add_argument("--duration", type=float, default=60.0, help="seconds of formation flight (real time)")
+    si.add_argument("--fail-slot", type=int, default=2, help="the agent that fails (default 2)")
+    si.add_argument("--fail-at", type=float, default=None, help="seconds after the start (default: half the run)")
+    si.add_argument("--no-failure", action="store_true")
+    si.add_argument("--params", default=None, help="a tuned-parameter file to export and fly")
+    si.add_argument("--seed", type=int, default=0)
+    si.add_argument("--out", default="sitl_out")
+    si.add_argument("--json", action="store_true")
+    si.set_defaults(func=cmd_sitl)
+
+    rp = sub.add_parser("replay", help="re-run the exported step functions on a flight log and check the outputs")
+    rp.add_argument("log")
+    rp.add_argument("--artifacts", default=None, help="artifacts directory (default: the one the log names)")
+    rp.add_argument("--variant", default=None, help="other artifacts (e.g. another filter) to run on the same inputs")
+    rp.add_argument("--json", action="store_true")
+    rp.set_defaults(func=cmd_replay)
     return p
 
 

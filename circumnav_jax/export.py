@@ -32,14 +32,18 @@ import subprocess
 import jax
 import numpy as np
 
-from . import __version__, agent_step
+from . import __version__, agent_step, event_triggered_dkf, relative_kf
 from .agent_step import DTYPES, pack, packing, unpack
 from .closed_loop import ClosedLoopParams, default_closed_loop_params
 from .scenario import Params, default_params
 
-__all__ = ["FORMAT", "param_table", "export_agent"]
+__all__ = ["FORMAT", "REL_FILTERS", "TARGET_FILTERS", "param_table", "export_agent"]
 
 FORMAT = "circumnav-export/1"
+REL_FILTERS = {"modified_kf": relative_kf.modified_kf, "classical_kf": relative_kf.classical_kf,
+               "bias_compensated_kf": relative_kf.bias_compensated_kf}
+TARGET_FILTERS = {"ci_dkf": event_triggered_dkf.ci_dkf, "event_dkf": event_triggered_dkf.event_triggered_dkf,
+                  "always_fuse_dkf": event_triggered_dkf.always_fuse_dkf, "local_kf": event_triggered_dkf.local_kf}
 
 
 def param_table(params: Params, cl: ClosedLoopParams) -> dict:
@@ -68,7 +72,8 @@ def _git_commit() -> str | None:
 
 def export_agent(out_dir: str, n_agents: int, params: Params | None = None, cl: ClosedLoopParams | None = None, *,
                  dt: float = 0.1, uwb_rate_hz: float = 200.0, uwb_samples: int | None = None,
-                 uwb_reset_after: int = 20, tuned: dict | None = None, tuned_path: str | None = None) -> dict:
+                 uwb_reset_after: int = 20, tuned: dict | None = None, tuned_path: str | None = None,
+                 rel_filter: str = "modified_kf", target_filter: str = "ci_dkf") -> dict:
     """Export the per-agent functions of an ``n_agents`` swarm to ``out_dir``; returns the manifest.
 
     Needs x64 (the functions are float64): call after ``jax.config.update("jax_enable_x64", True)``.
@@ -76,6 +81,9 @@ def export_agent(out_dir: str, n_agents: int, params: Params | None = None, cl: 
     ``uwb_samples``: rows of the raw-range buffer per period (default 2 x rate x dt, so a
     period may carry up to twice the nominal sample count; extra samples are dropped and
     counted by the runtime).
+    ``rel_filter`` (one of :data:`REL_FILTERS`) and ``target_filter`` (:data:`TARGET_FILTERS`):
+    the variants flown (the closed loop's defaults); other variants share the state layout, so
+    a flight log can be replayed through them for comparison (``circumnav replay --variant``).
     """
     if not jax.config.jax_enable_x64:
         raise RuntimeError("circumnav export writes float64 functions: enable x64 first "
@@ -89,8 +97,13 @@ def export_agent(out_dir: str, n_agents: int, params: Params | None = None, cl: 
         params, cl = apply_tuned(tuned, params, cl)
     nominal = int(round(uwb_rate_hz * dt))
     uwb_samples = uwb_samples or 2 * nominal
+    if rel_filter not in REL_FILTERS:
+        raise ValueError(f"unknown relative filter {rel_filter!r}; choose from {sorted(REL_FILTERS)}")
+    if target_filter not in TARGET_FILTERS:
+        raise ValueError(f"unknown target filter {target_filter!r}; choose from {sorted(TARGET_FILTERS)}")
     fns = agent_step.agent_functions(n_agents, params, cl, dt=dt, uwb_samples=uwb_samples,
-                                     uwb_reset_after=uwb_reset_after)
+                                     uwb_reset_after=uwb_reset_after, rel_filter=REL_FILTERS[rel_filter](dt),
+                                     dkf_filter=TARGET_FILTERS[target_filter](dt))
     lay = fns.layout
     st = [("state." + n, s, t) for n, s, t in lay.state]
     sigs = {"init": (fns.init, lay.init_in, st), "step_a": (fns.step_a, lay.a_in, lay.a_out),
@@ -119,6 +132,7 @@ def export_agent(out_dir: str, n_agents: int, params: Params | None = None, cl: 
         "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "n_agents": n_agents, "dt": dt, "uwb_rate_hz": uwb_rate_hz, "uwb_samples": uwb_samples,
         "uwb_reset_after": uwb_reset_after, "neighbour_timeout_s": float(np.asarray(cl.comm.timeout_s)),
+        "rel_filter": rel_filter, "target_filter": target_filter,
         "x64": True, "platforms": ["cpu"], "jax_version": jax.__version__,
         "circumnav_jax_version": __version__, "git_commit": _git_commit(),
         "param_hash": _sha256(p_text.encode()), "params": table,
