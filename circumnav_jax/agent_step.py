@@ -232,7 +232,7 @@ def agent_functions(n_agents: int, params: Params, cl: ClosedLoopParams, *, dt: 
         def body(u, r):
             return uwb_preprocessing.sample_step(u, r, params.uwb, uwb_reset_after)[0], None
 
-        uwb, _ = jax.lax.scan(body, uwb, raw)
+        uwb, _ = jax.lax.scan(body, uwb, raw, unroll=True)  # one straight-line kernel: ~3x faster here
         dist = jnp.where(jnp.any(jnp.isfinite(raw), axis=0), uwb.d, jnp.nan)
         prior, msg = agent_predict(ag, _meas(d, dist), d["index"], dkf_filter, cl.dkf)
         out = _state_to(ag, uwb, "state.")

@@ -280,6 +280,31 @@ def cmd_sitl(args) -> int:
     return 0
 
 
+def cmd_bench_onboard(args) -> int:
+    _setup(False)
+    import tempfile
+
+    from circumnav_onboard.bench import run_bench
+
+    from .export import export_agent
+
+    tuned = None
+    if args.params:
+        from .tuning import load_tuned
+        tuned = load_tuned(args.params)
+    with tempfile.TemporaryDirectory() as d:
+        export_agent(d, args.agents, tuned=tuned, tuned_path=args.params)
+        r = run_bench(d, args.seconds, realtime_priority=None if args.no_realtime else 10)
+    if args.json:
+        _print_json(r)
+    else:
+        print(f"{r['n_agents']} agents, {r['ticks']} ticks at 10 Hz ({r['scheduler']}, {r['cpu_count']} cores): "
+              f"step latency p99 {r['step_latency_p99_ms']:.3f} ms (worst agent; p50 "
+              f"{max(a['p50'] for a in r['step_latency_ms'].values()):.3f}), wake-up jitter p99 "
+              f"{r['jitter_p99_ms']:.3f} ms, {r['overruns']} overruns")
+    return 0
+
+
 def cmd_replay(args) -> int:
     _setup(False)
     from circumnav_onboard.replay import compare_variant, replay
@@ -407,6 +432,14 @@ def build_parser() -> argparse.ArgumentParser:
     si.add_argument("--out", default="sitl_out")
     si.add_argument("--json", action="store_true")
     si.set_defaults(func=cmd_sitl)
+
+    bo = sub.add_parser("bench-onboard", help="per-agent step latency and loop jitter of the onboard runtime (10 Hz)")
+    bo.add_argument("--agents", type=_positive_int, default=3)
+    bo.add_argument("--seconds", type=float, default=30.0)
+    bo.add_argument("--params", default=None, help="a tuned-parameter file")
+    bo.add_argument("--no-realtime", action="store_true", help="the default scheduler instead of SCHED_FIFO")
+    bo.add_argument("--json", action="store_true")
+    bo.set_defaults(func=cmd_bench_onboard)
 
     rp = sub.add_parser("replay", help="re-run the exported step functions on a flight log and check the outputs")
     rp.add_argument("log")

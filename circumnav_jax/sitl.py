@@ -129,7 +129,7 @@ def run_sitl(n_agents: int = 3, duration_s: float = 60.0, *, fail_slot: int | No
                "link": {"own_id": i, "bind": f"127.0.0.1:{lnk[i]}",
                         "peers": [f"127.0.0.1:{lnk[j]}" for j in range(n_agents) if j != i],
                         "hmac_key": key, "max_age_s": 0.3},
-               "duration_s": duration_s, "log": os.path.join(out_dir, f"agent{i}.cnlog"),
+               "duration_s": None, "log": os.path.join(out_dir, f"agent{i}.cnlog"),
                "stats": os.path.join(out_dir, f"agent{i}.stats.json"), "test_faults": (test_faults or {}).get(i, {}),
                "failsafe": failsafe or {}}
         for f in (cfg["log"], cfg["stats"]):
@@ -244,8 +244,9 @@ def run_sitl(n_agents: int = 3, duration_s: float = 60.0, *, fail_slot: int | No
         sitl_world.plot_sitl(truth, metrics, os.path.join(out_dir, "sitl.png"))
     except Exception as e:  # noqa: BLE001 - the numbers matter more than the figure
         report["plot_error"] = repr(e)
+    report = json.loads(json.dumps(report, default=float))  # the same keys as sitl.json (agent ids as strings)
     with open(os.path.join(out_dir, "sitl.json"), "w") as fh:
-        json.dump(report, fh, indent=1, default=float)
+        json.dump(report, fh, indent=1)
     _write_report(report, os.path.join(out_dir, "report.md"))
     return report
 

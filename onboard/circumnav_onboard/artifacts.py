@@ -83,7 +83,8 @@ class PackedFunction:
         self.input_names = [f[0] for f in inputs["fields"]]
         self.output_names = [f[0] for f in outputs["fields"]]
         self.in_bufs = [np.zeros(inputs["sizes"][t], dtype=t) for t in DTYPES]
-        self.inp = self._views(self.in_bufs, inputs)
+        v = self._views(self.in_bufs, inputs)
+        self.inp = {n: v[n] for n in self.input_names}  # persistent buffers: views made once
         self.out_bufs = None
         self._out_index = self._index(outputs)
         self.out = _Views([np.zeros(outputs["sizes"][t], dtype=t) for t in DTYPES], self._out_index)
@@ -180,6 +181,9 @@ def _enable_x64():
 
     if not jax.config.jax_enable_x64:
         jax.config.update("jax_enable_x64", True)
+    # run each call in the calling thread (the loop's, at its real-time priority) instead of
+    # handing it to a worker thread: about 0.1 ms less per call here, and no second wake-up
+    jax.config.update("jax_cpu_enable_async_dispatch", False)
     import jax.numpy as jnp
 
     if jnp.zeros(()).dtype != np.float64:

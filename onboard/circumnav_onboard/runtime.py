@@ -73,6 +73,7 @@ from .artifacts import Artifacts, load_artifacts
 __all__ = ["FailsafeConfig", "RuntimeConfig", "AgentCore", "Command", "Runtime", "link_schema", "main"]
 
 FORMATION, HOLD, SEARCH = "formation", "hold", "search"
+MEAS = ("delta.x", "delta.y", "psi", "q.x", "q.y", "R_q.0", "R_q.1", "R_q.2")  # scalar inputs of both phases
 
 
 @dataclass
@@ -126,7 +127,8 @@ class RuntimeConfig:
 
 
 FAULT_HOOKS = {
-    "nan_psi": "[t_from, t_to] seconds after t0: the yaw fed to the step is NaN (a corrupted input)",
+    "nan_step_input": "[t_from, t_to] seconds after t0: the yaw fed to the step functions is NaN (a corrupted "
+                      "value past the input checks: the step's output is non-finite)",
     "drop_telemetry": "[t_from, t_to]: every MAVLink message from the vehicle is discarded (telemetry lost)",
     "mute_setpoints": "[t_from, t_to]: no setpoints are sent (the vehicle's offboard-loss failsafe fires)",
 }
@@ -193,17 +195,27 @@ class AgentCore:
         self.fault_since = None
         self.active: set[str] = set()
         self.events: list[dict] = []
-        self.counts = {"uwb_samples": 0, "uwb_overflow": 0, "uwb_unknown_peer": 0, "detections": 0,
+        self.counts = {"uwb_samples": 0, "uwb_overflow": 0, "uwb_before_start": 0, "uwb_unknown_peer": 0, "detections": 0,
                        "messages": 0, "messages_late": 0, "non_finite": 0, "tick_errors": 0, "received": 0}
         self._pending = None
         self.last_cmd = None
         self.log_queue: list = []
+        self._meas_idx_a = self._f64_offsets(art.step_a, MEAS)
+        self._meas_idx_b = self._f64_offsets(art.step_b, MEAS)
+
+    @staticmethod
+    def _f64_offsets(f, names):
+        off = {n: o for n, t, o, s in f.inputs["fields"] if t == "float64" and not s}
+        return np.array([off[n] for n in names])
 
     # -- ingestion ---------------------------------------------------------------------------
     def add_range(self, peer: int, r: float, now: float) -> None:
         m = self.slot.get(int(peer))
         if m is None:
             self.counts["uwb_unknown_peer"] += 1
+            return
+        if self.state_f is None:  # before t0 nothing consumes them
+            self.counts["uwb_before_start"] += 1
             return
         if self.n_raw[m] >= self.R:
             self.counts["uwb_overflow"] += 1
@@ -310,8 +322,7 @@ class AgentCore:
         inp = f.inp
         inp["index"][...] = self.i
         inp["uwb_raw"][...] = self.raw
-        for n, v in meas.items():
-            inp[n][...] = v
+        f.in_bufs[0][self._meas_idx_a] = [meas[n] for n in MEAS]
         self.raw[...] = np.nan
         self.n_raw[...] = 0
         out = f.run()
@@ -338,8 +349,7 @@ class AgentCore:
         inp = f.inp
         inp["index"][...] = self.i
         inp["d"][...] = dist
-        for n, v in meas.items():
-            inp[n][...] = v
+        f.in_bufs[0][self._meas_idx_b] = [meas[n] for n in MEAS]
         inp["own.f64"][...] = msg_f
         inp["own.i32"][...] = msg_i
         rx = inp["received"]
@@ -630,21 +640,23 @@ class Runtime:
         tel = self.px4.telemetry
         age_pos, age_att = self.px4.telemetry_age(now)
         fresh_pos, fresh_att = age_pos <= stale, age_att <= stale
-        psi = tel.psi_enu if fresh_att else float("nan")
-        if self._fault("nan_psi", now):
-            psi = float("nan")
+        psi = tel.psi_enu if fresh_att and math.isfinite(tel.psi_enu) else float("nan")
+        fresh_att = fresh_att and math.isfinite(psi)
         pos = tel.pos_enu if fresh_pos else np.full(3, np.nan)
+        psi_in = psi if fresh_att else core._last_psi() if core.state_f is not None else 0.0  # stale: the last yaw
+        if self._fault("nan_step_input", now):
+            psi_in = float("nan")
         c0 = time.perf_counter()
         if core.state_f is None:
-            core.initialise(now, pos, psi)
-        wire = core.phase_a(k, now, pos, psi if math.isfinite(psi) else core._last_psi(), fresh_pos)
+            core.initialise(now, pos, psi_in)
+        wire = core.phase_a(k, now, pos, psi_in, fresh_pos)
         c1 = time.perf_counter()
         if wire is not None:
             self.link.send(wire, now)
         live = self.link.live_neighbours(now)
         self._wait_until(t_k + self.cfg.collect_s, k, until=lambda: core.have_all(k, live))
         c2 = time.perf_counter()
-        cmd = core.phase_b(k, self.clock(), fresh_pos, fresh_att and math.isfinite(psi),
+        cmd = core.phase_b(k, self.clock(), fresh_pos, fresh_att,
                            flying=self.handshake.state == "active" and not self.holding)
         c3 = time.perf_counter()
         self.latency_ms.append(((c1 - c0) + (c3 - c2)) * 1e3)
