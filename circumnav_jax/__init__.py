@@ -16,7 +16,7 @@ _SUBMODULES = (
     "stereo", "visibility", "event_triggered_dkf", "centralized_kf", "open_loop_simulation",
     "cooperative_estimation", "formation_control", "closed_loop", "numpy_reference_loop",
     "random_streams", "numpy_batched_loop", "bench_closed_loop", "sweep", "studies", "tuning",
-    "uwb_serial", "detection_input", "miluv", "ulog", "agent_step", "export", "sitl", "sitl_world",
+    "detection_input", "miluv", "ulog", "agent_step", "export", "sitl", "sitl_world",
 )
 
 

@@ -1,17 +1,24 @@
-"""LinkTrack NodeFrame2/NodeFrame3 parser (circumnav_jax.uwb_serial)."""
+"""LinkTrack NodeFrame2/NodeFrame3 parser (circumnav_onboard.uwb_serial)."""
 
 from __future__ import annotations
 
 import dataclasses
 import io
 import json
+import os
 import pathlib
+import sys
+import time
 
 import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from circumnav_jax import uwb_serial as us
+_ONBOARD = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "onboard")
+if _ONBOARD not in sys.path:
+    sys.path.insert(0, _ONBOARD)  # the main test environment does not install circumnav-onboard
+
+from circumnav_onboard import uwb_serial as us  # noqa: E402
 
 DATA = pathlib.Path(__file__).parent / "data"
 FAST = settings(max_examples=60, deadline=None)
@@ -376,3 +383,31 @@ def test_serial_reader_on_a_loopback_port():
     finally:
         port.close()
     assert list(us.read_serial_frames("loop://", timeout_s=0.01, max_idle_s=0.05)) == []
+
+
+def test_serial_range_source_on_a_pty():
+    """The runtime's UWB input reads a (pseudo-)serial port without blocking and maps LinkTrack
+    ids to agents; garbage between frames and other modules' frames are skipped."""
+    import os as _os
+
+    master, slave = _os.openpty()
+    src = us.SerialRangeSource(_os.ttyname(slave), module_id=1, agents={2: 1, 3: 2})
+    try:
+        assert src.poll() == []  # nothing there: returns at once
+        own = us.NodeFrame3(role=1, id=1, local_time_ms=5, system_time_ms=5, voltage_v=5.0,
+                            nodes=(us.NodeRecord(2, 2, 3.125), us.NodeRecord(2, 3, 4.5), us.NodeRecord(2, 9, 1.0)))
+        other = us.NodeFrame3(role=1, id=7, local_time_ms=5, system_time_ms=5, voltage_v=5.0,
+                              nodes=(us.NodeRecord(2, 2, 8.0),))
+        _os.write(master, b"\x00\x55garbage" + us.encode_frame(own) + us.encode_frame(other))
+        got = []
+        for _ in range(50):
+            got += src.poll()
+            if len(got) >= 2:
+                break
+            time.sleep(0.01)
+        assert got == [(1, 3.125), (2, 4.5)]
+        assert src.counts["unknown_node"] == 1 and src.counts["other_module"] == 1
+    finally:
+        src.close()
+        _os.close(master)
+        _os.close(slave)

@@ -94,6 +94,10 @@ class RuntimeConfig:
     mavlink: str = "udpin:127.0.0.1:14540"
     link: dict = field(default_factory=dict)  # circumnav_onboard.link.link_from_config keys
     feed_bind: str = "127.0.0.1:0"
+    # this agent's LinkTrack on a serial port: {"port": "/dev/ttyUSB0", "baudrate": 921600,
+    # "module_id": 1, "agents": {"2": 1, "3": 2}} (LinkTrack id -> agent id); None: ranges
+    # come on the sensor feed only (the SITL)
+    uwb_serial: dict | None = None
     t0: float | None = None
     duration_s: float | None = None
     preflight_s: float = 3.0
@@ -501,6 +505,12 @@ class Runtime:
                                               allow_placeholder_key=cfg.allow_placeholder_key)
         host, _, port = cfg.feed_bind.rpartition(":")
         self.feed = feed_mod.FeedReceiver(bind=(host, int(port)), own_id=cfg.agent_id)
+        self.uwb = None
+        if cfg.uwb_serial:
+            from .uwb_serial import DEFAULT_BAUDRATE, SerialRangeSource
+
+            u = cfg.uwb_serial
+            self.uwb = SerialRangeSource(u["port"], u["module_id"], u["agents"], u.get("baudrate", DEFAULT_BAUDRATE))
         self.px4_mod = px4_mod
         self.px4 = px4_mod.Px4Link(cfg.mavlink, sysid=cfg.agent_id + 1, target_system=cfg.agent_id + 1, clock=clock)
         self.handshake = px4_mod.OffboardHandshake(self.px4)
@@ -536,9 +546,12 @@ class Runtime:
                 self.core.add_detection(f["visible"], f["q"], f["R_q"], f["timestamp"])
         for msg in self.link.poll(now):
             self.core.add_message(msg.sender, msg.fields, tick)
+        if self.uwb is not None:
+            for peer, r in self.uwb.poll():
+                self.core.add_range(peer, r, now)
 
     def _wait_until(self, t_end, tick, until=None):
-        fds = [self.px4.fileno(), self.link.fileno(), self.feed.fileno()]
+        fds = [self.px4.fileno(), self.link.fileno(), self.feed.fileno()] + ([self.uwb.fileno()] if self.uwb else [])
         while True:
             now = self.clock()
             if now >= t_end or self.stop_reason or (until is not None and until()):
@@ -690,7 +703,7 @@ class Runtime:
             self.core.flush_log()
             self.log.write("stats", {}, {k: v for k, v in st.items() if k != "events"})
             self.log.close()
-        for c in (self.link, self.feed, self.px4):
+        for c in (self.link, self.feed, self.px4) + ((self.uwb,) if self.uwb else ()):
             try:
                 c.close()
             except Exception:  # noqa: BLE001

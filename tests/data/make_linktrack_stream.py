@@ -25,9 +25,9 @@ import sys
 import numpy as np
 
 HERE = pathlib.Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE.parents[1]))
+sys.path.insert(0, str(HERE.parents[1] / "onboard"))
 
-from circumnav_jax import uwb_serial as us  # noqa: E402
+from circumnav_onboard import uwb_serial as us  # noqa: E402
 
 SEED = 20240601
 N_FRAMES = 200

@@ -110,7 +110,7 @@ __all__ = [
     "HEADER", "NODE_FRAME2_MARK", "NODE_FRAME3_MARK", "DEFAULT_BAUDRATE", "Role",
     "NodeRecord", "NodeFrame2", "NodeFrame3", "Frame", "ParserStats", "LinkTrackParser",
     "encode_frame", "decode_frame", "checksum", "ranges_from_frames", "RangeSamples",
-    "iter_frames", "read_serial_frames",
+    "iter_frames", "read_serial_frames", "SerialRangeSource",
 ]
 
 HEADER = 0x55
@@ -696,3 +696,61 @@ def read_serial_frames(port: Any, baudrate: int = DEFAULT_BAUDRATE, parser: Link
     finally:
         if own:
             port.close()
+
+
+class SerialRangeSource:
+    """The onboard runtime's UWB input: this agent's LinkTrack on a serial port, read without
+    blocking inside the real-time loop (select on :meth:`fileno`, then :meth:`poll`).
+
+    Parameters
+    ----------
+    port : str or port object
+        A device name or pyserial URL (opened with ``timeout=0``: reads never block), or an
+        already open port object with ``read``, ``in_waiting`` and ``fileno``.
+    module_id : int
+        This agent's own LinkTrack id: only the frames it reports are used (a module in DR
+        mode may also relay others' frames).
+    agents : mapping {node id: agent id}
+        Which swarm agent each remote LinkTrack id belongs to; ranges to other ids are
+        counted in ``unknown_node`` and dropped.
+    """
+
+    def __init__(self, port: Any, module_id: int, agents: dict, baudrate: int = DEFAULT_BAUDRATE):
+        self.parser = LinkTrackParser()
+        self.module_id = int(module_id)
+        self.agents = {int(k): int(v) for k, v in agents.items()}
+        self._own = not hasattr(port, "read")
+        if self._own:
+            import serial
+
+            port = serial.serial_for_url(port, baudrate=baudrate, timeout=0)
+        self.port = port
+        self.counts = {"frames": 0, "other_module": 0, "unknown_node": 0, "ranges": 0}
+
+    def fileno(self) -> int:
+        return self.port.fileno()
+
+    def poll(self) -> list[tuple[int, float]]:
+        """(peer agent id, raw range in m) of every range received since the last poll."""
+        out = []
+        try:
+            chunk = self.port.read(max(1, self.port.in_waiting))
+        except (OSError, ValueError):  # a port that went away: no ranges (the runtime's UWB timeout acts)
+            return out
+        for frame in self.parser.feed(chunk or b""):
+            self.counts["frames"] += 1
+            if frame.id != self.module_id:
+                self.counts["other_module"] += 1
+                continue
+            for node in frame.nodes:
+                peer = self.agents.get(node.id)
+                if peer is None:
+                    self.counts["unknown_node"] += 1
+                    continue
+                out.append((peer, float(node.distance_m)))
+                self.counts["ranges"] += 1
+        return out
+
+    def close(self) -> None:
+        if self._own:
+            self.port.close()
