@@ -16,8 +16,8 @@ artifacts, then print READY) -> pick t0 a few seconds ahead -> start the world -
 ``START t0`` -> the runtimes stream setpoints, switch their vehicles to OFFBOARD and arm
 before t0 -> the formation runs from t0 for ``duration_s`` -> at ``fail_at_s`` the world
 fails one vehicle (it stops, no ranges, no detections) and that agent's runtime is killed
-(SIGKILL, a crash) -> at the end the others get SIGTERM (Hold, a clean stop) and write
-their statistics.
+(SIGKILL, a crash) -> at t0 + duration the others get SIGTERM (Hold, a clean stop) and
+write their statistics, and the world ends.
 
 Reported (and written to ``OUT/sitl.json``, ``OUT/sitl.png``, ``OUT/report.md``): the
 circumnavigation study's metrics on the truth log (radius error RMS after ``settle_s``,
@@ -168,7 +168,7 @@ def run_sitl(n_agents: int = 3, duration_s: float = 60.0, *, fail_slot: int | No
             bar = tqdm(total=int(duration_s), unit="s", desc="sitl")
         killed = forged = False
         frozen = {i: 0 for i in (freeze or {})}  # 0 running, 1 stopped, 2 resumed
-        while time.time() < t0 + duration_s + 0.5:
+        while time.time() < t0 + duration_s:
             t = time.time() - t0
             for i, (a, b) in (freeze or {}).items():
                 if frozen[i] == 0 and t >= a:

@@ -20,6 +20,7 @@ Never imports ``circumnav_jax``.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import os
 import time
@@ -33,7 +34,7 @@ __all__ = ["run_bench", "main"]
 
 
 def run_bench(artifacts_dir: str, seconds: float = 30.0, *, realtime_priority: int | None = 10,
-              period_s: float | None = None) -> dict:
+              period_s: float | None = None, gc_control: bool = True) -> dict:
     sched, note = _realtime(realtime_priority)  # first: XLA's threads inherit it
     art = load_artifacts(artifacts_dir)
     N, dt = art.n_agents, period_s or art.dt
@@ -48,6 +49,10 @@ def run_bench(artifacts_dir: str, seconds: float = 30.0, *, realtime_priority: i
         c.add_detection(True, pos[i] - target, R, t0)
         c.initialise(t0, np.r_[pos[i], 2.0], float(psi[i]))
     n_ticks = int(round(seconds / dt))
+    if gc_control:  # as the runtime: no garbage collection inside a step (see runtime.Runtime.run)
+        gc.collect()
+        gc.freeze()
+        gc.disable()
     lat = np.zeros((n_ticks, N))
     jit = np.zeros(n_ticks)
     overruns = 0
@@ -83,6 +88,10 @@ def run_bench(artifacts_dir: str, seconds: float = 30.0, *, realtime_priority: i
                 raise RuntimeError(f"agent {i}: non-finite command in the benchmark")
         if time.time() > t0 + (k + 2) * dt:
             overruns += 1
+        if gc_control:
+            gc.collect(0)  # between steps
+    if gc_control:
+        gc.enable()
     q = lambda a, p: float(np.percentile(a, p))  # noqa: E731
     agents = {i: {"p50": q(lat[:, i], 50), "p99": q(lat[:, i], 99), "max": float(lat[:, i].max())} for i in range(N)}
     return {"n_agents": N, "period_s": dt, "ticks": n_ticks, "scheduler": sched, "scheduler_note": note,
@@ -97,9 +106,11 @@ def main(argv=None) -> int:
     p.add_argument("artifacts")
     p.add_argument("--seconds", type=float, default=30.0)
     p.add_argument("--no-realtime", action="store_true", help="the default scheduler instead of SCHED_FIFO")
+    p.add_argument("--gc-in-steps", action="store_true", help="leave Python's garbage collector on during steps")
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
-    r = run_bench(a.artifacts, a.seconds, realtime_priority=None if a.no_realtime else 10)
+    r = run_bench(a.artifacts, a.seconds, realtime_priority=None if a.no_realtime else 10,
+                  gc_control=not a.gc_in_steps)
     if a.json:
         print(json.dumps(r, indent=2))
     else:

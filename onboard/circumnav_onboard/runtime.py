@@ -28,7 +28,9 @@ One period (dt = 0.1 s) on absolute deadlines t_k = t0 + k dt:
    successor's deadline is an overrun and the missed deadlines are skipped.
 
 Per-step latency is the time of the two phases (packing, the compiled calls, unpacking and
-the checks); the loop's state lives in :class:`AgentCore`, owned by the loop.
+the checks); the loop's state lives in :class:`AgentCore`, owned by the loop. The loop runs
+at SCHED_FIFO priority when the system allows it, and Python's garbage collector runs only
+between steps.
 
 Failsafes (each logged to the flight log and ``events`` with a reason, on entry and exit):
 
@@ -54,6 +56,7 @@ treated as a non-finite output.
 
 from __future__ import annotations
 
+import gc
 import json
 import math
 import os
@@ -614,6 +617,11 @@ class Runtime:
                 raise SystemExit(f"expected 'START <t0>' on stdin, got {line!r}")
             t0 = float(line[1])
         self.px4.request_message_intervals(50.0, self.clock())
+        # no garbage collection inside a step: what exists now is frozen, the collector runs
+        # only between steps, so that a collection never lands inside one
+        gc.collect()
+        gc.freeze()
+        gc.disable()
         k = -int(round(cfg.preflight_s / dt))
         k_end = None if cfg.duration_s is None else int(round(cfg.duration_s / dt))
         stale = cfg.failsafe.stale_periods * dt
@@ -639,6 +647,7 @@ class Runtime:
                 self.core.event(self.clock(), "tick_error", "".join(traceback.format_exception_only(type(e), e)).strip())
                 self._send(self.clock(), None)
             self.ticks += 1
+            gc.collect(2 if self.ticks % 600 == 0 else 1 if self.ticks % 50 == 0 else 0)  # idle time
             now = self.clock()
             k_next = k + 1
             if now > t0 + k_next * dt:
@@ -686,6 +695,7 @@ class Runtime:
             self.px4.request_hold(now)
 
     def stop(self) -> dict:
+        gc.enable()
         now = self.clock()
         if self.stop_reason:
             self.core.event(now, "stop", f"{self.stop_reason}: requesting Hold, clean stop")
