@@ -520,6 +520,7 @@ class Runtime:
         self.stop_reason = None
         self.latency_ms: list[float] = []
         self.log_ms: list[float] = []
+        self.phase_ms: list[tuple] = []
         self.jitter_ms: list[float] = []
         self.overruns = 0
         self.ticks = 0
@@ -682,6 +683,7 @@ class Runtime:
                            flying=self.handshake.state == "active" and not self.holding)
         c3 = time.perf_counter()
         self.latency_ms.append(((c1 - c0) + (c3 - c2)) * 1e3)
+        self.phase_ms.append(((c1 - c0) * 1e3, (c3 - c2) * 1e3))
         now = self.clock()
         self._send(now, cmd)
         self._check_vehicle(now)
@@ -727,6 +729,8 @@ class Runtime:
             "step_latency_ms": {"p50": _pct(lat, 50), "p99": _pct(lat, 99), "max": max(lat) if lat else None},
             "jitter_ms": {"p50": _pct(jit, 50), "p99": _pct(jit, 99), "max": max(jit) if jit else None},
             "log_write_ms": {"p50": _pct(self.log_ms, 50), "p99": _pct(self.log_ms, 99)},
+            "phase_a_ms": {"p50": _pct([a for a, _ in self.phase_ms], 50), "p99": _pct([a for a, _ in self.phase_ms], 99)},
+            "phase_b_ms": {"p50": _pct([b for _, b in self.phase_ms], 50), "p99": _pct([b for _, b in self.phase_ms], 99)},
             "warmup_latency_ms": self.art.warmup_latency_ms, "counts": self.core.counts,
             "handshake": {"state": self.handshake.state, "reason": self.handshake.reason,
                           "events": self.handshake.events},
