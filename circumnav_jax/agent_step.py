@@ -32,12 +32,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import uwb_preprocessing
+from . import stereo, uwb_preprocessing
 from .closed_loop import AgentState, ClosedLoopParams, Inbox, Message, OwnMeasurements, agent_predict, agent_update
 from .event_triggered_dkf import TargetFilter, ci_dkf
 from .open_loop_simulation import neighbour_table
 from .relative_kf import RelativeFilter, modified_kf
 from .scenario import Params
+from .stereo import CameraParams
 
 __all__ = ["Layout", "layout", "packing", "pack", "unpack", "AgentFunctions", "agent_functions", "default_inputs",
            "DTYPES", "NEVER"]
@@ -56,6 +57,8 @@ class Layout(NamedTuple):
     b_in: list
     b_out: list
     message: list
+    detect_in: list
+    detect_out: list
 
 
 def _msg_leaves(N: int, lead=()):
@@ -132,7 +135,9 @@ def layout(n_agents: int, uwb_samples: int) -> Layout:
     b_in += [("received", (M,), "bool"), ("inbox.f64", (M, msz[f]), f), ("inbox.i32", (M, msz[i]), i)]
     b_out = st + [("u.x", (), f), ("u.y", (), f), ("u_psi", (), f), ("u1.x", (), f), ("u1.y", (), f),
                   ("u2.x", (), f), ("u2.y", (), f), ("n_live", (), i), ("dkf_mode", (), i)]
-    return Layout(state, init_in, a_in, a_out, b_in, b_out, message)
+    detect_in = [("u_px", (), f), ("v_px", (), f), ("depth_m", (), f), ("psi", (), f)]
+    detect_out = [("q.x", (), f), ("q.y", (), f), ("R_q.0", (), f), ("R_q.1", (), f), ("R_q.2", (), f)]
+    return Layout(state, init_in, a_in, a_out, b_in, b_out, message, detect_in, detect_out)
 
 
 def _state_from(d, prefix=""):
@@ -176,17 +181,18 @@ def _meas(d, dist):
 
 
 class AgentFunctions(NamedTuple):
-    """init, step_a, step_b: dict -> dict functions on the named leaves of :func:`layout`."""
+    """init, step_a, step_b, detect: dict -> dict functions on the named leaves of :func:`layout`."""
 
     layout: Layout
     init: object
     step_a: object
     step_b: object
+    detect: object
 
 
 def agent_functions(n_agents: int, params: Params, cl: ClosedLoopParams, *, dt: float = 0.1, uwb_samples: int = 40,
                     uwb_reset_after: int = 20, rel_filter: RelativeFilter | None = None,
-                    dkf_filter: TargetFilter | None = None) -> AgentFunctions:
+                    dkf_filter: TargetFilter | None = None, camera: CameraParams | None = None) -> AgentFunctions:
     """The three per-agent functions of an ``n_agents`` swarm with the given parameters
     (the closed loop's defaults: the modified KF and the covariance-intersection DKF).
 
@@ -196,6 +202,10 @@ def agent_functions(n_agents: int, params: Params, cl: ClosedLoopParams, *, dt: 
       seen, theta from the own bearing), except that the other agents' phases are unknown
       (age NEVER) until their first message.
     step_a, step_b: the two phases of a period (module docstring).
+    detect(u_px, v_px, depth_m, psi): a detection (pixel, depth) to q_i0 with the camera model
+      (:func:`stereo.pixel_to_relative_position`, eq:target_relative_pos; ``camera``: default
+      :func:`stereo.default_camera`) and its covariance, the closed loop's stereo model
+      (sigma0 + k_range |q|^2)^2 I.
     """
     N, M = n_agents, n_agents - 1
     lay = layout(N, uwb_samples)
@@ -253,6 +263,14 @@ def agent_functions(n_agents: int, params: Params, cl: ClosedLoopParams, *, dt: 
                     "dkf_mode": jnp.asarray(cmd.dkf_mode).astype(jnp.int32)})
         return out
 
+    camera = camera or stereo.default_camera()
+
+    def detect(d):
+        q = stereo.pixel_to_relative_position(d["u_px"], d["v_px"], d["depth_m"], d["psi"], camera)
+        sp = cl.stereo
+        s2 = (sp.sigma0 + sp.k_range * (q[0] * q[0] + q[1] * q[1])) ** 2
+        return {"q.x": q[0], "q.y": q[1], "R_q.0": s2, "R_q.1": jnp.zeros_like(s2), "R_q.2": s2}
+
     def typed(fn, ins, outs):
         def f(d):
             d = {n: jnp.asarray(d[n], dt_) for n, _, dt_ in ins}
@@ -261,7 +279,8 @@ def agent_functions(n_agents: int, params: Params, cl: ClosedLoopParams, *, dt: 
         return f
 
     return AgentFunctions(lay, typed(init, lay.init_in, [("state." + n, s, t) for n, s, t in lay.state]),
-                          typed(step_a, lay.a_in, lay.a_out), typed(step_b, lay.b_in, lay.b_out))
+                          typed(step_a, lay.a_in, lay.a_out), typed(step_b, lay.b_in, lay.b_out),
+                          typed(detect, lay.detect_in, lay.detect_out))
 
 
 def default_inputs(lay_items, fill=None) -> dict:

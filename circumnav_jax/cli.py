@@ -256,7 +256,7 @@ def cmd_export(args) -> int:
                      "functions": {k: v["sha256"] for k, v in m["functions"].items()},
                      "rel_filter": m["rel_filter"], "target_filter": m["target_filter"]})
     else:
-        print(f"exported init, step_a, step_b for {m['n_agents']} agents ({m['rel_filter']}, {m['target_filter']}; "
+        print(f"exported {', '.join(m['functions'])} for {m['n_agents']} agents ({m['rel_filter']}, {m['target_filter']}; "
               f"params {m['param_hash'][:12]}) -> {args.out}/manifest.json")
     return 0
 

@@ -2,7 +2,7 @@
 
 What is written to ``DIR``:
 
-* ``init.jaxexport``, ``step_a.jaxexport``, ``step_b.jaxexport``: the functions of
+* ``init.jaxexport``, ``step_a.jaxexport``, ``step_b.jaxexport``, ``detect.jaxexport``: the functions of
   :mod:`circumnav_jax.agent_step` (the closed loop's own ``agent_predict``/``agent_update``
   and Algorithm 1), float64, platform ``cpu``, with every parameter (tuned gains included)
   folded in as constants;
@@ -32,7 +32,7 @@ import subprocess
 import jax
 import numpy as np
 
-from . import __version__, agent_step, event_triggered_dkf, relative_kf
+from . import __version__, agent_step, event_triggered_dkf, relative_kf, stereo
 from .agent_step import DTYPES, pack, packing, unpack
 from .closed_loop import ClosedLoopParams, default_closed_loop_params
 from .scenario import Params, default_params
@@ -107,7 +107,7 @@ def export_agent(out_dir: str, n_agents: int, params: Params | None = None, cl: 
     lay = fns.layout
     st = [("state." + n, s, t) for n, s, t in lay.state]
     sigs = {"init": (fns.init, lay.init_in, st), "step_a": (fns.step_a, lay.a_in, lay.a_out),
-            "step_b": (fns.step_b, lay.b_in, lay.b_out)}
+            "step_b": (fns.step_b, lay.b_in, lay.b_out), "detect": (fns.detect, lay.detect_in, lay.detect_out)}
     os.makedirs(out_dir, exist_ok=True)
     functions = {}
     for name, (fn, ins, outs) in sigs.items():
@@ -142,6 +142,7 @@ def export_agent(out_dir: str, n_agents: int, params: Params | None = None, cl: 
         "state_sizes": packing(st)["sizes"],
         "message": [[n, list(s), t] for n, s, t in lay.message],
         "message_packing": packing(lay.message),
+        "camera": {k: np.asarray(v).tolist() for k, v in stereo.default_camera()._asdict().items()},
         "functions": functions,
     }
     tmp = os.path.join(out_dir, "manifest.json.tmp")

@@ -93,7 +93,7 @@ def test_exported_functions_match_library_functions(exported):
     """1e-12 in float64 (DESIGN: the onboard runtime flies exactly what was analysed); in
     practice the exported program is the same XLA computation, so the outputs agree bit for bit."""
     art = load_artifacts(exported, expected_agents=N)
-    assert art.warm and set(art.warmup_latency_ms) == {"init", "step_a", "step_b"}
+    assert art.warm and set(art.warmup_latency_ms) == {"init", "step_a", "step_b", "detect"}
     lib = agent_step.agent_functions(N, default_params(), default_closed_loop_params(N), uwb_samples=40)
     ref = {"init": jax.jit(lib.init), "step_a": jax.jit(lib.step_a), "step_b": jax.jit(lib.step_b)}
     calls = record_sequence({n: getattr(art, n) for n in ("init", "step_a", "step_b")})
@@ -123,7 +123,7 @@ def test_manifest_contents(exported):
     assert m["format"] == "circumnav-export/1" and m["x64"] is True and m["n_agents"] == N
     assert m["jax_version"] == jax.__version__ and len(m["param_hash"]) == 64
     assert m["params"]["cl.control.kp"] == 1.5
-    for f in ("init", "step_a", "step_b"):
+    for f in ("init", "step_a", "step_b", "detect"):
         assert len(m["functions"][f]["sha256"]) == 64
     # the state is the same prefix of every function's vectors
     sf = m["state_sizes"]["float64"]
@@ -178,3 +178,44 @@ def test_runtime_loads_without_the_library(exported):
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd="/", timeout=300)
     assert r.returncode == 0, r.stderr
     assert "ok" in r.stdout
+
+
+def test_exported_detect_matches_the_library_conversion(exported):
+    """The exported ``detect`` is detection_input.detection_to_q_i0 (the camera model) plus the
+    closed loop's stereo covariance; 1e-12 on random detections and yaws."""
+    from circumnav_jax import detection_input as di
+
+    art = load_artifacts(exported, warm_up=0)
+    rng = np.random.default_rng(0)
+    sp = default_closed_loop_params(N).stereo
+    for _ in range(50):
+        u, v, depth, psi = rng.uniform(100, 700), rng.uniform(50, 400), rng.uniform(0.5, 8.0), rng.uniform(-3, 3)
+        out = art.detect({"u_px": u, "v_px": v, "depth_m": depth, "psi": psi})
+        q = di.detection_to_q_i0(di.Detection(u, v, depth, 0.9, 10.0), psi, 10.0)
+        np.testing.assert_allclose([out["q.x"], out["q.y"]], q, rtol=1e-12, atol=1e-12)
+        s2 = (float(sp.sigma0) + float(sp.k_range) * float(q @ q)) ** 2
+        np.testing.assert_allclose([out["R_q.0"], out["R_q.1"], out["R_q.2"]], [s2, 0.0, s2], rtol=1e-12)
+
+
+def test_detection_source_over_udp():
+    import socket
+    import time
+
+    from circumnav_onboard import detection as D
+
+    src = D.DetectionSource(("127.0.0.1", 0), camera_id=0)
+    det = D.Detection(400.0, 250.0, 3.0, 0.8, 12.5, 0)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        for data in (D.encode_binary(det), D.encode_json(det).encode(), b"garbage", b"{bad json",
+                     D.encode_binary(det._replace(camera_id=1))):
+            s.sendto(data, src.address)
+        got = []
+        for _ in range(100):
+            got += src.poll()
+            if len(got) >= 2 and src.stats.rejected_total >= 3:
+                break
+            time.sleep(0.01)
+    src.close()
+    assert got == [det, det]
+    assert src.stats.rejected["other_camera"] == 1 and src.stats.rejected_total == 3
+    assert D.is_fresh(det, 12.6) and not D.is_fresh(det, 13.0) and not D.is_fresh(det._replace(confidence=0.1), 12.6)

@@ -179,3 +179,40 @@ def test_bad_configs_rejected(art, tmp_path):
         AgentCore(art, 0, [[0, 0]])
     with pytest.raises(ValueError, match="agent_id"):
         AgentCore(art, 3, np.zeros((3, 2)))
+
+
+def test_runtime_turns_pixel_detections_into_q(art, tmp_path):
+    """With the config key ``detections`` the runtime receives the detector's messages itself and
+    converts fresh ones with the exported ``detect`` function at the current yaw."""
+    import socket
+    import time
+
+    from circumnav_jax import detection_input as di
+    from circumnav_onboard import detection as D
+    from circumnav_onboard.runtime import Runtime
+
+    cfg = RuntimeConfig.from_dict({
+        "agent_id": 0, "artifacts": art.directory, "initial_positions": np.zeros((3, 2)).tolist(),
+        "mavlink": "udpin:127.0.0.1:0", "link": {"own_id": 0, "bind": "127.0.0.1:0", "hmac_key": None},
+        "detections": {"bind": "127.0.0.1:0", "camera_id": 0, "max_age_s": 0.5, "min_confidence": 0.5},
+        "realtime_priority": None})
+    rt = Runtime(cfg, art=art)
+    try:
+        rt.px4.telemetry.psi_enu = 0.7
+        now = time.time()
+        fresh = D.Detection(430.0, 260.0, 4.0, 0.9, now)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.sendto(D.encode_binary(fresh._replace(confidence=0.2)), rt.detections.address)  # too unsure
+            s.sendto(D.encode_binary(fresh._replace(timestamp_s=now - 5.0)), rt.detections.address)  # stale
+            s.sendto(D.encode_binary(fresh), rt.detections.address)
+        for _ in range(100):
+            rt._drain(time.time(), 0)
+            if rt.core.det is not None:
+                break
+            time.sleep(0.01)
+        t, visible, q, R = rt.core.det
+        assert visible and t == now and rt.core.counts["detections_rejected"] == 2
+        np.testing.assert_allclose(q, di.detection_to_q_i0(fresh, 0.7, now), rtol=1e-12)
+        assert R[0] > 0 and R[1] == 0 and R[2] == R[0]
+    finally:
+        rt.stop()

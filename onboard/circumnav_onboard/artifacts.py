@@ -30,7 +30,7 @@ __all__ = ["FORMAT", "ArtifactError", "PackedFunction", "Artifacts", "load_artif
 
 FORMAT = "circumnav-export/1"
 DTYPES = ("float64", "int32", "bool")
-FUNCTIONS = ("init", "step_a", "step_b")
+FUNCTIONS = ("init", "step_a", "step_b")  # required; "detect" (pixel detections to q_i0) when exported
 
 
 class ArtifactError(RuntimeError):
@@ -215,8 +215,9 @@ def load_artifacts(directory: str, *, expected_agents: int | None = None, warm_u
     missing = [f for f in FUNCTIONS if f not in manifest.get("functions", {})]
     if missing:
         raise ArtifactError(f"{mpath}: functions {missing} missing")
+    names = list(FUNCTIONS) + [f for f in manifest["functions"] if f not in FUNCTIONS]
     blobs = {}
-    for name in FUNCTIONS:
+    for name in names:
         spec = manifest["functions"][name]
         path = os.path.join(directory, spec["file"])
         try:
@@ -233,7 +234,7 @@ def load_artifacts(directory: str, *, expected_agents: int | None = None, warm_u
     from jax import export as jexport
 
     functions = {}
-    for name in FUNCTIONS:
+    for name in names:
         spec = manifest["functions"][name]
         try:
             exp = jexport.deserialize(bytearray(blobs[name]))

@@ -101,6 +101,11 @@ class RuntimeConfig:
     # "module_id": 1, "agents": {"2": 1, "3": 2}} (LinkTrack id -> agent id); None: ranges
     # come on the sensor feed only (the SITL)
     uwb_serial: dict | None = None
+    # the detector's messages (circumnav_onboard.detection, binary or JSON over UDP), turned
+    # into q_i0 by the exported ``detect`` function with the current yaw: {"bind":
+    # "127.0.0.1:14700", "camera_id": 0, "max_age_s": 0.2, "min_confidence": 0.5}; None:
+    # q_i0 comes on the sensor feed (the SITL)
+    detections: dict | None = None
     t0: float | None = None
     duration_s: float | None = None
     preflight_s: float = 3.0
@@ -509,6 +514,16 @@ class Runtime:
         host, _, port = cfg.feed_bind.rpartition(":")
         self.feed = feed_mod.FeedReceiver(bind=(host, int(port)), own_id=cfg.agent_id)
         self.uwb = None
+        self.detections = None
+        if cfg.detections:
+            from .detection import DetectionSource
+
+            dc = dict(cfg.detections)
+            if "detect" not in self.art.functions:
+                raise ValueError("config 'detections' needs artifacts with the 'detect' function (re-export)")
+            h, _, p = dc.get("bind", "127.0.0.1:14700").rpartition(":")
+            self.detections = DetectionSource((h, int(p)), camera_id=dc.get("camera_id"))
+            self._det_gate = (float(dc.get("max_age_s", 0.2)), float(dc.get("min_confidence", 0.5)))
         if cfg.uwb_serial:
             from .uwb_serial import DEFAULT_BAUDRATE, SerialRangeSource
 
@@ -553,9 +568,24 @@ class Runtime:
         if self.uwb is not None:
             for peer, r in self.uwb.poll():
                 self.core.add_range(peer, r, now)
+        if self.detections is not None:
+            self._ingest_detections(now)
+
+    def _ingest_detections(self, now):
+        from .detection import is_fresh
+
+        psi = self.px4.telemetry.psi_enu
+        for det in self.detections.poll():
+            if not is_fresh(det, now, *self._det_gate) or not math.isfinite(psi):
+                self.core.counts["detections_rejected"] = self.core.counts.get("detections_rejected", 0) + 1
+                continue
+            out = self.art.detect({"u_px": det.u_px, "v_px": det.v_px, "depth_m": det.depth_m, "psi": psi})
+            self.core.add_detection(True, [out["q.x"], out["q.y"]], [out["R_q.0"], out["R_q.1"], out["R_q.2"]],
+                                    det.timestamp_s)
 
     def _wait_until(self, t_end, tick, until=None):
-        fds = [self.px4.fileno(), self.link.fileno(), self.feed.fileno()] + ([self.uwb.fileno()] if self.uwb else [])
+        fds = [self.px4.fileno(), self.link.fileno(), self.feed.fileno()]
+        fds += [s.fileno() for s in (self.uwb, self.detections) if s is not None]
         while True:
             now = self.clock()
             if now >= t_end or self.stop_reason or (until is not None and until()):
@@ -715,7 +745,7 @@ class Runtime:
             self.core.flush_log()
             self.log.write("stats", {}, {k: v for k, v in st.items() if k != "events"})
             self.log.close()
-        for c in (self.link, self.feed, self.px4) + ((self.uwb,) if self.uwb else ()):
+        for c in (self.link, self.feed, self.px4) + tuple(s for s in (self.uwb, self.detections) if s is not None):
             try:
                 c.close()
             except Exception:  # noqa: BLE001
