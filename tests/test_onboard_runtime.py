@@ -216,3 +216,16 @@ def test_runtime_turns_pixel_detections_into_q(art, tmp_path):
         assert R[0] > 0 and R[1] == 0 and R[2] == R[0]
     finally:
         rt.stop()
+
+
+def test_example_config_parses_and_its_placeholder_key_is_refused():
+    import json
+
+    from circumnav_onboard import link as L
+
+    path = os.path.join(_ONBOARD, "runtime_example.json")
+    cfg = RuntimeConfig.from_dict(json.load(open(path)))
+    assert cfg.agent_id == 0 and cfg.uwb_serial["module_id"] == 1 and cfg.detections["camera_id"] == 0
+    assert cfg.failsafe.persist_s == 5.0
+    with pytest.raises(ValueError, match="placeholder"):
+        L.link_from_config(cfg.link)
