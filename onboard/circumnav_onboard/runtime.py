@@ -212,13 +212,14 @@ class AgentCore:
         self._pending = None
         self.last_cmd = None
         self.log_queue: list = []
-        self._meas_idx_a = self._f64_offsets(art.step_a, MEAS)
-        self._meas_idx_b = self._f64_offsets(art.step_b, MEAS)
-
-    @staticmethod
-    def _f64_offsets(f, names):
-        off = {n: o for n, t, o, s in f.inputs["fields"] if t == "float64" and not s}
-        return np.array([off[n] for n in names])
+        # offsets into the float64 vectors, looked up once
+        self._meas_idx_a = _f64_offsets(art.step_a.inputs, MEAS)
+        self._meas_idx_b = _f64_offsets(art.step_b.inputs, MEAS)
+        out_b = art.step_b.outputs  # the state prefix is the same in every function's vectors
+        self._u_idx = _f64_offsets(out_b, ("state.u.x", "state.u.y"))
+        self._psi_idx = int(_f64_offsets(out_b, ("state.psi",))[0])
+        self._check_idx = _f64_offsets(out_b, ["state.theta"] + [f"state.dkf.{k}" for k in range(14)])
+        self._q_offsets = tuple(_f64_offsets(art.manifest["message_packing"], ("q.x", "q.y")))
 
     # -- ingestion ---------------------------------------------------------------------------
     def add_range(self, peer: int, r: float, now: float) -> None:
@@ -325,8 +326,8 @@ class AgentCore:
         self._log("init", _vectors(f), {"t": now, "agent": self.i})
 
     def phase_a(self, k: int, now: float, pos, psi: float, fresh: bool) -> dict | None:
-        """Algorithm 1, the DKF prior and the message of tick k; returns the link fields (None
-        when the step failed and nothing may be sent)."""
+        """Algorithm 1, the DKF prior and the message of tick k; returns the link fields (NaN
+        entries sent as 0 with a finiteness flag)."""
         f = self.art.step_a
         meas = self._measurements(now, pos, psi, fresh)
         f.in_bufs[0][:self.Sf] = self.state_f
@@ -433,32 +434,11 @@ class AgentCore:
     def _last_psi(self):
         return float(self.state_f[self._psi_idx])
 
-    @property
-    def _q_offsets(self):
-        if not hasattr(self, "_qo"):
-            off = {n: o for n, _, o, _ in self.art.manifest["message_packing"]["fields"]}
-            self._qo = (off["q.x"], off["q.y"])
-        return self._qo
 
-    @property
-    def _u_idx(self):
-        return self._state_offsets(("state.u.x", "state.u.y"))
-
-    @property
-    def _psi_idx(self):
-        return self._state_offsets(("state.psi",))[0]
-
-    @property
-    def _check_idx(self):
-        names = ["state.theta"] + [f"state.dkf.{k}" for k in range(14)]
-        return self._state_offsets(tuple(names))
-
-    def _state_offsets(self, names):
-        cache = self.__dict__.setdefault("_so", {})
-        if names not in cache:
-            off = {n: o for n, t, o, s in self.art.step_b.outputs["fields"] if t == "float64"}
-            cache[names] = np.array([off[n] for n in names])
-        return cache[names]
+def _f64_offsets(packing: dict, names) -> np.ndarray:
+    """Offsets of the named scalar float64 leaves in a packing (manifest ``inputs``/``outputs``)."""
+    off = {n: o for n, t, o, s in packing["fields"] if t == "float64" and not s}
+    return np.array([off[n] for n in names])
 
 
 def _vectors(f) -> dict:
@@ -704,8 +684,7 @@ class Runtime:
             core.initialise(now, pos, psi_in)
         wire = core.phase_a(k, now, pos, psi_in, fresh_pos)
         c1 = time.perf_counter()
-        if wire is not None:
-            self.link.send(wire, now)
+        self.link.send(wire, now)
         live = self.link.live_neighbours(now)
         self._wait_until(t_k + self.cfg.collect_s, k, until=lambda: core.have_all(k, live))
         c2 = time.perf_counter()
