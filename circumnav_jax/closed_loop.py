@@ -596,18 +596,19 @@ def _loop(first, block_noise, S, scenario: Scenario, params: Params, cl: ClosedL
     if remat:  # reverse mode stores only each step's carry and recomputes the step
         one_carry = jax.checkpoint(one_carry)
 
-    def block(c, b):
-        kb = b * K + jnp.arange(K)
+    def block(cb, _):
+        c, b = cb
+        kb = b * K + jnp.arange(K, dtype=jnp.int32)
         nz = block_noise(kb)
         if rec is None:  # one copy of the step in the program (half the compile time)
             c, _ = jax.lax.scan(lambda c, x: (one_carry(c, x), None), c, (kb, nz))
-            return c, None
+            return (c, b + 1), None
         c, _ = jax.lax.scan(lambda c, x: (one_carry(c, x), None), c,
                             jax.tree_util.tree_map(lambda a: a[:-1], (kb, nz)))
         c, view = one(c, jax.tree_util.tree_map(lambda a: a[-1], (kb, nz)))
-        return c, rec(view())
+        return (c, b + 1), rec(view())
 
-    (_, acc), recs = jax.lax.scan(block, (carry0, acc0), jnp.arange(T // K))
+    ((_, acc), _), recs = jax.lax.scan(block, ((carry0, acc0), jnp.zeros((), jnp.int32)), None, length=T // K)
     if full_record:
         return to_front(recs)
     return (to_front(acc) if reduce is not None else None), (to_front(recs) if rec is not None else None)

@@ -47,6 +47,25 @@ def test_normals_and_events_have_the_stated_distribution():
     assert e[hit].min() >= 0.5 and e[hit].max() <= 2.5 and abs(e[hit].mean() - 1.5) < 0.02
 
 
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_box_muller_polynomials_match_libm(dtype):
+    """log and sin/cos(2 pi u) of the Box-Muller step are polynomials here (they vectorise);
+    on every uniform they can produce (1e6 random words and the extremes) they equal numpy's
+    libm results to a few ulp: |error| <= 4 eps (sin, cos: absolute, the reference's own
+    argument 2 pi u is rounded; log: relative, plus 4 eps absolute near u = 1)."""
+    w = np.random.default_rng(0).integers(0, 2 ** 32, 10 ** 6, dtype=np.uint64).astype(np.uint32)
+    w = np.concatenate([w, np.array([0, 1, 2 ** 30, 2 ** 31, 3 * 2 ** 30, 2 ** 32 - 1], np.uint32)])
+    u = rs.uniforms(jnp.asarray(w), dtype)
+    eps = np.finfo(dtype).eps
+    un = np.asarray(u, np.float64)
+    sin, cos = (np.asarray(a, np.float64) for a in rs.sincos_2pi(u))
+    assert np.max(np.abs(sin - np.sin(2 * np.pi * un))) <= 4 * eps
+    assert np.max(np.abs(cos - np.cos(2 * np.pi * un))) <= 4 * eps
+    ref = np.log(un)
+    err = np.abs(np.asarray(rs.log_unit(u), np.float64) - ref)
+    assert np.all(err <= 4 * eps * np.abs(ref) + 4 * eps)
+
+
 SC = Scenario(n_agents=3, n_steps=60, dt=0.1, burn_in_s=1.0, record_every=5)
 
 
