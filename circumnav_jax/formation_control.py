@@ -23,6 +23,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
+from . import vecmath
 from .visibility import wrap_angle
 
 __all__ = ["ControlParams", "default_control_params", "oscillator_gains", "oscillator_step",
@@ -79,11 +80,17 @@ def oscillator_step(theta_i, theta_j, alive_j, n_live, params: ControlParams, dt
       Any trailing batch shape A works: theta_i, n_live of shape A, theta_j, alive_j (M,) + A.
     """
     n_max = theta_j.shape[0] + 1
-    d = theta_i - theta_j  # (M,) + A
+    # sin(l d), d = theta_i - theta_j, from the phases' sin and cos (those of the desired
+    # states) by the angle-difference formula and sin((l+1) d) = 2 cos d sin(l d) - sin((l-1) d)
+    si, ci = vecmath.sincos(theta_i)
+    sj, cj = vecmath.sincos(theta_j)
+    sin_d, cos_d = si * cj - ci * sj, ci * cj + si * sj  # (M,) + A
     coupling = 0.0
+    sin_prev, sin_l = jnp.zeros_like(sin_d), sin_d
     for l in range(1, n_max + 1):
         G_l = _gain(l, n_live, params.g)
-        coupling = coupling + G_l / (l * n_live) * jnp.sum(jnp.where(alive_j, jnp.sin(l * d), 0.0), axis=0)
+        coupling = coupling + G_l / (l * n_live) * jnp.sum(jnp.where(alive_j, sin_l, 0.0), axis=0)
+        sin_prev, sin_l = sin_l, 2.0 * cos_d * sin_l - sin_prev
     dtheta = 2.0 * jnp.pi * dt / params.period
     return wrap_angle(theta_i + dtheta + dt * coupling)
 
@@ -91,7 +98,8 @@ def oscillator_step(theta_i, theta_j, alive_j, n_live, params: ControlParams, dt
 def desired_xy(theta, params: ControlParams, dt: float):
     """(p*_x, p*_y, v*_x, v*_y) for phases theta of any shape (eq:desired_pos_i0; v*_i0 =
     (R_Delta_theta - I) p*_i0 / dt, DESIGN pitfall 7)."""
-    px, py = params.rho * jnp.cos(theta), params.rho * jnp.sin(theta)
+    s_th, c_th = vecmath.sincos(theta)
+    px, py = params.rho * c_th, params.rho * s_th
     dtheta = 2.0 * jnp.pi * dt / params.period
     c, s = jnp.cos(dtheta) - 1.0, jnp.sin(dtheta)
     return px, py, (c * px - s * py) / dt, (s * px + c * py) / dt

@@ -17,9 +17,8 @@ alternatives (``rng`` section). Here:
 * uniforms are (w + 1/2) 2^-32 in (0, 1) (float32: the top 24 bits, (w' + 1/2) 2^-24);
 * standard normals come in pairs by Box-Muller from two words (tails to 6.8 sigma in
   float64 and 5.9 sigma in float32, since u >= 2^-33 resp. 2^-25); its log and its
-  sin/cos of 2 pi u are evaluated here by polynomials (:func:`log_unit`,
-  :func:`sincos_2pi`, within a few ulp of libm), because XLA's CPU float64 log, sin and cos
-  are 4-9 times slower than this arithmetic, which vectorises;
+  sin/cos of 2 pi u are polynomials (:mod:`~circumnav_jax.vecmath`, within a few ulp of
+  libm), because XLA's CPU float64 log, sin and cos are several times slower;
 * a Bernoulli(p) event with a U(lo, hi) size comes from one word: u < p, size lo + (hi -
   lo) u / p (given u < p, u / p is uniform).
 
@@ -32,7 +31,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["key_words", "threefry2x32", "words", "uniforms", "normals", "bernoulli_uniform", "log_unit", "sincos_2pi"]
+from . import vecmath
+
+__all__ = ["key_words", "threefry2x32", "words", "uniforms", "normals", "bernoulli_uniform"]
 
 _ROT = ((13, 15, 26, 6), (17, 29, 16, 24))
 
@@ -84,54 +85,6 @@ def uniforms(w, dtype):
     return ((w >> jnp.uint32(8)).astype(dtype) + 0.5) * (2.0 ** -24)
 
 
-# Taylor coefficients: sin x = x sum_k (-1)^k x^2k / (2k+1)!, cos x = sum_k (-1)^k x^2k / (2k)!
-# on |x| <= pi/4 (truncation below 1e-16 relative with 8 resp. 9 terms); 2 atanh(s) =
-# 2 sum_k s^(2k+1) / (2k+1) on |s| <= 3 - 2 sqrt 2 (10 terms)
-_SIN = tuple((-1) ** k / float(np.prod(np.arange(1, 2 * k + 2, dtype=np.float64))) for k in range(8))
-_COS = tuple((-1) ** k / float(np.prod(np.arange(1, 2 * k + 1, dtype=np.float64))) for k in range(9))
-_ATANH = tuple(2.0 / (2 * k + 1) for k in range(10))
-
-
-def _horner(coefs, y):
-    out = coefs[-1]
-    for c in coefs[-2::-1]:
-        out = out * y + c
-    return out
-
-
-def sincos_2pi(u):
-    """(sin 2 pi u, cos 2 pi u) for u in [0, 1]: exact reduction to the nearest quarter turn
-    (u - q/4 is exact in binary floating point), then Taylor polynomials on |x| <= pi/4."""
-    dtype = u.dtype
-    q = jnp.round(4.0 * u)
-    x = (2.0 * np.pi) * (u - 0.25 * q)
-    y = x * x
-    s = x * _horner(tuple(dtype.type(c) for c in _SIN), y)
-    c = _horner(tuple(dtype.type(c) for c in _COS), y)
-    n = q.astype(jnp.int32) & 3
-    sin = jnp.where(n == 0, s, jnp.where(n == 1, c, jnp.where(n == 2, -s, -c)))
-    cos = jnp.where(n == 0, c, jnp.where(n == 1, -s, jnp.where(n == 2, -c, s)))
-    return sin, cos
-
-
-def log_unit(u):
-    """Natural log of positive normal floats (the uniforms here): u = m 2^e with m in
-    [sqrt(1/2), sqrt(2)) from the bits, log m = 2 atanh((m - 1) / (m + 1)) by its series."""
-    dtype = u.dtype
-    if dtype == jnp.float64:
-        it, mbits, bias = jnp.int64, 52, 1023
-    else:
-        it, mbits, bias = jnp.int32, 23, 127
-    bits = jax.lax.bitcast_convert_type(u, it)
-    e = (bits >> mbits) - bias
-    m = jax.lax.bitcast_convert_type((bits & ((1 << mbits) - 1)) | (bias << mbits), dtype)  # [1, 2)
-    big = m > np.sqrt(2.0)
-    m = jnp.where(big, 0.5 * m, m)
-    e = jnp.where(big, e + 1, e).astype(dtype)
-    s = (m - 1.0) / (m + 1.0)
-    return s * _horner(tuple(dtype.type(c) for c in _ATANH), s * s) + e * dtype.type(np.log(2.0))
-
-
 def normals(w, dtype):
     """Standard normals (one per word; an even number of words, axis 0) by Box-Muller on
     pairs (w_j, w_j+n/2)."""
@@ -140,8 +93,8 @@ def normals(w, dtype):
         raise ValueError("normals() needs an even number of words")
     u = uniforms(w, dtype)
     u1, u2 = u[: n // 2], u[n // 2:]
-    r = jnp.sqrt(-2.0 * log_unit(u1))
-    sin, cos = sincos_2pi(u2)
+    r = jnp.sqrt(-2.0 * vecmath.log(u1))
+    sin, cos = vecmath.sincos_2pi(u2)
     return jnp.concatenate([r * cos, r * sin], axis=0)
 
 

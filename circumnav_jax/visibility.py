@@ -14,6 +14,8 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
+from . import vecmath
+
 __all__ = ["Occluders", "no_occluders", "segment_hits_circle", "segment_hits_box", "line_of_sight",
            "in_field_of_view", "is_visible", "is_visible_xy", "wrap_angle"]
 
@@ -29,9 +31,19 @@ def no_occluders(dtype=np.float64) -> Occluders:
     return Occluders(circles=np.zeros((0, 3), dtype), boxes=np.zeros((0, 5), dtype))
 
 
+_TWO_PI_HI = float(np.float32(2.0 * np.pi))  # 2 pi = hi + lo, k * hi exact for |k| < 2^29
+_TWO_PI_LO = float(2.0 * np.pi - _TWO_PI_HI)
+
+
 def wrap_angle(a):
-    """Wrap to (-pi, pi] (DESIGN pitfall 2)."""
-    return jnp.pi - jnp.mod(jnp.pi - a, 2.0 * jnp.pi)
+    """Wrap to (-pi, pi] (DESIGN pitfall 2): a - 2 pi k, k = round(a / 2 pi), with 2 pi in two
+    parts (within an ulp of the exact remainder; elementwise arithmetic, which vectorises,
+    where ``fmod`` is a scalar library call on CPU)."""
+    a = jnp.asarray(a)
+    k = jnp.round(a * (1.0 / (2.0 * np.pi)))
+    y = (a - k * _TWO_PI_HI) - k * _TWO_PI_LO
+    y = jnp.where(y <= -np.pi, y + 2.0 * np.pi, y)
+    return jnp.where(y > np.pi, y - 2.0 * np.pi, y)
 
 
 def _hits_circle_xy(ax, ay, bx, by, cx, cy, r):
@@ -70,8 +82,12 @@ def _line_of_sight_xy(ax, ay, bx, by, occ: Occluders):
 
 
 def _in_field_of_view_xy(ax, ay, psi, bx, by, fov_rad, max_range):
+    """|angle between the bearing r = b - a and the yaw| <= fov/2, tested as
+    r . (cos psi, sin psi) >= ||r|| cos(fov/2) (no atan2), and ||r|| <= max_range."""
     rx, ry = bx - ax, by - ay
-    return (jnp.abs(wrap_angle(jnp.arctan2(ry, rx) - psi)) <= 0.5 * fov_rad) & (jnp.sqrt(rx * rx + ry * ry) <= max_range)
+    n = jnp.sqrt(rx * rx + ry * ry)
+    s, c = vecmath.sincos(psi)
+    return (rx * c + ry * s >= n * jnp.cos(0.5 * jnp.asarray(fov_rad, n.dtype))) & (n <= max_range)
 
 
 def segment_hits_circle(a, b, circle):

@@ -9,6 +9,7 @@ import pytest
 
 from circumnav_jax import closed_loop as cl
 from circumnav_jax import random_streams as rs
+from circumnav_jax import vecmath
 from circumnav_jax.montecarlo import trial_keys
 from circumnav_jax.scenario import Scenario, default_params
 from circumnav_jax.studies import circumnavigation as cn
@@ -58,12 +59,29 @@ def test_box_muller_polynomials_match_libm(dtype):
     u = rs.uniforms(jnp.asarray(w), dtype)
     eps = np.finfo(dtype).eps
     un = np.asarray(u, np.float64)
-    sin, cos = (np.asarray(a, np.float64) for a in rs.sincos_2pi(u))
+    sin, cos = (np.asarray(a, np.float64) for a in vecmath.sincos_2pi(u))
     assert np.max(np.abs(sin - np.sin(2 * np.pi * un))) <= 4 * eps
     assert np.max(np.abs(cos - np.cos(2 * np.pi * un))) <= 4 * eps
     ref = np.log(un)
-    err = np.abs(np.asarray(rs.log_unit(u), np.float64) - ref)
+    err = np.abs(np.asarray(vecmath.log(u), np.float64) - ref)
     assert np.all(err <= 4 * eps * np.abs(ref) + 4 * eps)
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_sincos_matches_libm(dtype):
+    """vecmath.sincos on angles up to 1e5 rad (phases predicted far ahead reach 2e4): |error|
+    <= 4 eps + |x| eps / 4 against libm in float64 (float32: 4 eps + |x| eps, its reduction
+    constants being float32-rounded), and its derivative is cos resp. -sin."""
+    rng = np.random.default_rng(1)
+    x = np.concatenate([rng.uniform(-7, 7, 10 ** 5), rng.uniform(-1e5, 1e5, 10 ** 5), [0.0, np.pi / 4, np.pi, -np.pi]])
+    x = x.astype(dtype)
+    eps = np.finfo(dtype).eps
+    xs = np.asarray(x, np.float64)
+    sin, cos = (np.asarray(a, np.float64) for a in vecmath.sincos(jnp.asarray(x)))
+    bound = 4 * eps + np.abs(xs) * eps * (0.25 if dtype == np.float64 else 1.0)
+    assert np.all(np.abs(sin - np.sin(xs)) <= bound) and np.all(np.abs(cos - np.cos(xs)) <= bound)
+    ds = jax.vmap(jax.grad(lambda v: vecmath.sincos(v)[0]))(jnp.asarray(x[:1000]))
+    np.testing.assert_allclose(np.asarray(ds, np.float64), np.cos(xs[:1000]), atol=8 * eps)
 
 
 SC = Scenario(n_agents=3, n_steps=60, dt=0.1, burn_in_s=1.0, record_every=5)
