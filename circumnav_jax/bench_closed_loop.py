@@ -149,15 +149,19 @@ def filterpy_rate(n_agents: int, trials: int, steps: int, seed: int = 0) -> dict
     return {"trial_steps_per_s": trials * steps / t, "trials": trials, "steps": steps, "seconds": t}
 
 
-def run_closed_loop_bench(trials: int = 4096, steps: int = 600, numpy_trials: int = 256, numpy_steps: int = 60,
+def run_closed_loop_bench(trials: int = 4096, steps: int = 600, numpy_trials=(256, 1024), numpy_steps: int = 60,
                           filterpy_trials: int = 2, filterpy_steps: int = 60, repeats: int = 3,
                           dtype=np.float64, agents=(3, 6)) -> dict:
     """The ``closed_loop`` section of the bench JSON: per N, JAX rate and ratios vs NumPy and
-    filterpy measured in this process; plus float32 vs float64 at N = 3."""
+    filterpy measured in this process. NumPy runs at each batch size in ``numpy_trials``
+    and the ratio uses its fastest (its rate peaks at about a thousand trials: smaller
+    batches pay Python's per-call cost, larger ones fall out of the caches)."""
     out = {}
     for n in agents:
         j = jax_rate(n, trials, steps, repeats, dtype)
-        npr = numpy_rate(n, numpy_trials, numpy_steps, max(1, repeats - 1))
+        sizes = (numpy_trials,) if np.isscalar(numpy_trials) else tuple(numpy_trials)
+        runs = [numpy_rate(n, m, numpy_steps, max(1, repeats - 1)) for m in sizes]
+        npr = dict(max(runs, key=lambda r: r["trial_steps_per_s"]), by_trials=runs)
         fp = filterpy_rate(n, filterpy_trials, filterpy_steps)
         out[str(n)] = {"trial_steps_per_s": j["trial_steps_per_s"], "ratio_vs_numpy": j["trial_steps_per_s"] / npr["trial_steps_per_s"],
                        "ratio_vs_filterpy": j["trial_steps_per_s"] / fp["trial_steps_per_s"],

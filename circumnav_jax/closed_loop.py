@@ -366,7 +366,9 @@ def simulate_closed_loop(key, scenario: Scenario, params: Params, cl: ClosedLoop
     Outputs (streaming metrics), written per trial:
       reduce: None, or ``(acc0, update)`` with ``update(acc, view, k) -> acc`` called on every
         step's :class:`LoopRecord` view of one trial (k = 0..T-1, the step just taken):
-        running sums, minima, event times. Only what ``update`` reads is computed.
+        running sums, minima, event times. Only what ``update`` reads is computed. An
+        ``update`` with the attribute ``batched = True`` is instead called once on the
+        whole batch (every view field with the trial axes last) and must broadcast.
       record: None, or ``record(view) -> pytree`` stored every ``record_every`` steps (a
         coarse time grid; T must be a multiple of it).
     Differentiation (gain tuning): ``remat=True`` makes reverse mode store only each step's
@@ -573,8 +575,9 @@ def _loop(first, block_noise, S, scenario: Scenario, params: Params, cl: ClosedL
     if reduce is not None:
         acc0, upd = reduce
         acc0 = jax.tree_util.tree_map(lambda a: full(ex(a), jnp.shape(a)), acc0)
-        for _ in S:
-            upd = jax.vmap(upd, in_axes=(-1, -1, None), out_axes=-1)
+        if not getattr(upd, "batched", False):  # a per-trial update: vmapped over the trials
+            for _ in S:
+                upd = jax.vmap(upd, in_axes=(-1, -1, None), out_axes=-1)
     else:
         acc0, upd = (), None
     rec = record

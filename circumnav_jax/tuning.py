@@ -193,16 +193,28 @@ def problem(name: str = "circumnavigation", horizon_s: float = 60.0, n_agents: i
 
 # ---- the objective --------------------------------------------------------------------------
 
-def _spacing_sq(rel, live):
-    """mean over the gaps between angularly adjacent live agents of (gap - 2 pi / N)^2 (rad^2)."""
-    n_all = rel.shape[0]
-    ang = jnp.where(live, jnp.mod(jnp.arctan2(rel[:, 1], rel[:, 0]), 2 * jnp.pi), 1e3 + jnp.arange(n_all))
-    a = jnp.sort(ang)
-    n = jnp.sum(live)
-    idx = jnp.arange(n_all)
-    nxt = jnp.where(idx + 1 < n, jnp.roll(a, -1), a[0] + 2 * jnp.pi)
-    err = jnp.where(idx < n, nxt - a - 2 * jnp.pi / jnp.maximum(n, 1), 0.0)
-    return jnp.sum(err * err) / jnp.maximum(n, 1)
+def _spacing_sq(rx, ry, live):
+    """mean over the gaps between angularly adjacent live agents of (gap - 2 pi / N)^2 (rad^2),
+    from the agents' positions relative to the target (rx, ry: (N,) + batch) and liveness.
+
+    The angles are sorted by an odd-even transposition network of min/max (the agent count
+    is static): the same sorted values as ``jnp.sort``, in elementwise operations that stay
+    vectorised over the trials and differentiate without gathers."""
+    n_all = rx.shape[0]
+    ang = jnp.arctan2(ry, rx)
+    ang = jnp.where(ang < 0, ang + 2 * jnp.pi, ang)  # [0, 2 pi); the dead sort last
+    a = [jnp.where(live[i], ang[i], 1e3 + i) for i in range(n_all)]
+    for r in range(n_all):
+        for i in range(r % 2, n_all - 1, 2):
+            a[i], a[i + 1] = jnp.minimum(a[i], a[i + 1]), jnp.maximum(a[i], a[i + 1])
+    n = jnp.sum(live, axis=0)
+    nn = jnp.maximum(n, 1)
+    total = 0.0
+    for i in range(n_all):
+        nxt = jnp.where(i + 1 < n, a[(i + 1) % n_all], a[0] + 2 * jnp.pi)
+        err = jnp.where(i < n, nxt - a[i] - 2 * jnp.pi / nn, 0.0)
+        total = total + err * err
+    return total / nn
 
 
 TERMS = ("radius", "spacing", "target", "effort")
@@ -210,19 +222,23 @@ TERMS = ("radius", "spacing", "target", "effort")
 
 def objective_reduce(rho, dtype):
     """(acc0, update) for :func:`simulate_closed_loop`: running sums of the four terms, each
-    a mean over the live quadrotors of the step."""
+    a mean over the live quadrotors of the step. ``update`` is written on a trailing batch of
+    trials (``update.batched``: the loop calls it on the whole batch, not through vmap)."""
 
     def update(acc, v, k):
-        live = v.alive
+        live = v.alive  # (N,) + batch
         w = live.astype(dtype)
-        n = jnp.maximum(jnp.sum(w), 1.0)
-        rel = v.x_quads[:, :2] - v.x_target[None, :2]
-        r = jnp.sqrt(jnp.sum(rel * rel, -1)) - rho
-        est = jnp.sum((v.p_i0_hat - rel) ** 2, -1)
-        terms = dict(radius=jnp.sum(w * r * r) / n, spacing=rho * rho * _spacing_sq(rel, live),
-                     target=jnp.sum(w * jnp.where(live, est, 0.0)) / n, effort=jnp.sum(w * jnp.sum(v.u * v.u, -1)) / n)
+        n = jnp.maximum(jnp.sum(w, axis=0), 1.0)
+        rx, ry = v.x_quads[:, 0] - v.x_target[0], v.x_quads[:, 1] - v.x_target[1]
+        r = jnp.sqrt(rx * rx + ry * ry) - rho
+        ex, ey = v.p_i0_hat[:, 0] - rx, v.p_i0_hat[:, 1] - ry
+        ux, uy = v.u[:, 0], v.u[:, 1]
+        terms = dict(radius=jnp.sum(w * r * r, axis=0) / n, spacing=rho * rho * _spacing_sq(rx, ry, live),
+                     target=jnp.sum(w * jnp.where(live, ex * ex + ey * ey, 0.0), axis=0) / n,
+                     effort=jnp.sum(w * (ux * ux + uy * uy), axis=0) / n)
         return {t: acc[t] + terms[t] for t in TERMS}
 
+    update.batched = True
     return {t: jnp.zeros((), dtype) for t in TERMS}, update
 
 
