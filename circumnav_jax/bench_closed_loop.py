@@ -11,7 +11,8 @@ the study's failure at 60 s when the horizon reaches it).
 In the same process, on the same scenario:
 * JAX: the batched loop (trials as the fast axis), the chunk split over the host devices;
 * NumPy: :func:`~circumnav_jax.numpy_batched_loop.closed_loop_numpy_batched` (vectorised over
-  trials), on pre-drawn noise whose generation is *not* timed (favours NumPy);
+  trials), on pre-drawn noise whose generation is *not* timed (favours NumPy), at 256 and
+  1024 trials; the ratio is against the faster;
 * filterpy: :func:`~circumnav_jax.numpy_batched_loop.closed_loop_filterpy`, one trial at a
   time, filterpy KalmanFilter objects for the relative filters and the DKF's Kalman part
   (noise not timed either).
