@@ -472,6 +472,9 @@ def closed_loop_numpy_batched(noise, scenario, params, cl, n_steps: int | None =
         dl = np.where(received[..., None], delta[:, :, None] - delta[:, nbr], np.nan)
         rx_n, rP_n, rd_n, rk_n = _modified_kf_batched(rx_, rP, rd, rk, d_link[:, s["link_of"]], dl,
                                                       u[:, :, None] - u_rx_new, fp, dt)
+        if not alive.all():  # a failed agent's filters keep their state (its DKF and control use it)
+            for a_new, a_old in zip((rx_n, rP_n, rd_n, rk_n), (rx_, rP, rd, rk)):
+                a_new[:, ~alive] = a_old[:, ~alive]
         prior_ok = (np.isfinite(xpr.sum(-1)) & np.isfinite(Ppr.sum((-1, -2))))[:, nbr]
         x_i, P_i = _ci_dkf_batched(xpr, Ppr, q, Rq, received, prior_ok, q[:, nbr], Rq[:, nbr], xpr[:, nbr],
                                    Ppr[:, nbr], rx_n, rP_n)
@@ -662,7 +665,7 @@ def closed_loop_filterpy(noise, scenario, params, cl, n_steps: int | None = None
                     Rm = Sstar.copy()
                     Rm[0, 0] += np.tanh(fp["a"] * kc) * pbar @ Sdel @ pbar
                     f.update(z, R=Rm, H=H)
-                x_rel[m], P_rel[m] = f.x[:, 0], f.P
+                x_rel[m], P_rel[m] = (f.x[:, 0], f.P) if alive[i] else (saved[m][0][:, 0], saved[m][1])
             # DKF update: own measurement by filterpy, the rest covariance intersection (ci mode)
             xb, Pm = priors[i]
             nbs = [m for m, j in enumerate(nbr[i])

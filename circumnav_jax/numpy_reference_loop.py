@@ -220,6 +220,8 @@ def closed_loop_numpy(noise, scenario, params, cl, n_steps: int | None = None) -
             u_rx_i = np.where(rx[:, None], np.array([u[j] for j in nbr[i]]), u_rx[i])
             dl = np.array([delta[i] - delta[j] if rx[m] else [np.nan, np.nan] for m, j in enumerate(nbr[i])])
             rel_i, _ = nr.kf_step("modified_kf", rel[i], d_link[link_of[i]], dl, u[i][None] - u_rx_i, fp, dt)
+            if not alive[i]:  # a failed agent's filters keep their state (and its DKF and control use it)
+                rel_i = rel[i]
             nb = {"mask": list(rx), "q": [q[j] for j in nbr[i]], "R_q": [Rq[j] for j in nbr[i]],
                   "x_prior": [priors[j][0] for j in nbr[i]], "P_prior": [priors[j][1] for j in nbr[i]],
                   "x_rel": list(rel_i.x), "P_rel": list(rel_i.P)}
