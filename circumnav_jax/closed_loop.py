@@ -227,8 +227,7 @@ def agent_update(state: AgentState, prior, meas: OwnMeasurements, inbox: Inbox, 
     reaches a running agent. A stopped agent's relative filters keep their state, and what
     it computes from them (recorded, never flown) uses the kept state; the caller freezes
     the rest. Freezing the filters here, before the DKF and the controller read them, also
-    lets XLA compute the filter update once instead of once per kernel that reads it (the
-    closed loop ran about 30 % faster).
+    lets XLA compute the filter update once instead of once per kernel that reads it.
     """
     rx = inbox.received
     msg = inbox.msg

@@ -498,15 +498,17 @@ def closed_loop_numpy_batched(noise, scenario, params, cl, n_steps: int | None =
         upsi = -cp["k_psi"] * wrap_angle(psi - np.arctan2(-x_i[..., 1], -x_i[..., 0]))
         out["theta"][:, k] = theta
         out["u"][:, k] = u_n
-        # live agents take their new state; failed ones keep theirs (copied into the new arrays)
+        # live agents take their new state; failed ones keep theirs (copied into the new
+        # arrays; the relative filters were kept above)
         psi_n = wrap_angle(psi + upsi)
-        new = [rx_n, rP_n, rd_n, rk_n, x_i, P_i, th_n, u_n, age_n, tab, tage, u_rx_new, psi_n]
-        old = [rx_, rP, rd, rk, dx, dP, theta, u, age, ptab, page, u_rx, psi]
+        new = [x_i, P_i, th_n, u_n, age_n, tab, tage, u_rx_new, psi_n]
+        old = [dx, dP, theta, u, age, ptab, page, u_rx, psi]
         if not alive.all():
             dead = ~alive
             for a_new, a_old in zip(new, old):
                 a_new[:, dead] = a_old[:, dead]
-        rx_, rP, rd, rk, dx, dP, theta, u, age, ptab, page, u_rx, psi = new
+        rx_, rP, rd, rk = rx_n, rP_n, rd_n, rk_n
+        dx, dP, theta, u, age, ptab, page, u_rx, psi = new
         out["p_i0_hat"][:, k] = dx[..., :2]
         out["x_quads"][:, k] = xq_new
         out["x_target"][:, k] = xt_new
