@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import formation_control as fc, random_streams as rs, uwb_preprocessing, visibility
+from . import adjoint, formation_control as fc, random_streams as rs, uwb_preprocessing, visibility
 from .event_triggered_dkf import DkfParams, FlatNeighbours, TargetFilter, ci_dkf
 from .open_loop_simulation import StereoParams, link_table, neighbour_table
 from .relative_kf import RelativeFilter, modified_kf
@@ -212,7 +212,7 @@ def agent_predict(state: AgentState, meas: OwnMeasurements, index, dkf_filter: T
 
 def agent_update(state: AgentState, prior, meas: OwnMeasurements, inbox: Inbox, index, nbr_row,
                  rel_filter: RelativeFilter, dkf_filter: TargetFilter, filt_params, dkfp: DkfParams,
-                 cp: fc.ControlParams, timeout_steps, dt: float, sharpness=None, running=None):
+                 cp: fc.ControlParams, timeout_steps, dt: float, sharpness=None, running=None, cotangent_one=None):
     """Step 4 for agent i (``index``; ``nbr_row``: the slots of its M neighbours), from its own
     data only: relative filters, DKF update, liveness, oscillator, formation and yaw control.
 
@@ -228,7 +228,11 @@ def agent_update(state: AgentState, prior, meas: OwnMeasurements, inbox: Inbox, 
     it computes from them (recorded, never flown) uses the kept state; the caller freezes
     the rest. Freezing the filters here, before the DKF and the controller read them, also
     lets XLA compute the filter update once instead of once per kernel that reads it.
+    ``cotangent_one`` (differentiation only; None onboard): a runtime 1 for
+    :func:`adjoint.barrier` at the relative filters' and the DKF's outputs, the DKF prior,
+    the neighbours' phases and the command; the values do not change.
     """
+    one = cotangent_one
     rx = inbox.received
     msg = inbox.msg
     u_rx = tuple(jnp.where(rx, a, b) for a, b in zip(msg.u_prev, state.u_rx))
@@ -238,9 +242,12 @@ def agent_update(state: AgentState, prior, meas: OwnMeasurements, inbox: Inbox, 
     rel, _ = rel_filter.flat.step(state.rel, rel_in, filt_params)
     if running is not None:
         rel = tuple(jnp.where(running, a, b) for a, b in zip(rel, state.rel))
+    rel = adjoint.barrier(rel, one)
+    prior = adjoint.barrier(prior, one)
     nb = FlatNeighbours(mask=rx, q=msg.q, R_q=msg.R_q, x_prior=msg.prior[:4], P_prior=msg.prior[4:],
                         x_rel=rel[:4], P_rel=rel[4:14])
     dkf, dinfo = dkf_filter.flat.update(prior, meas.q + meas.R_q, nb, dkfp)
+    dkf = adjoint.barrier(dkf, one)
     age = jnp.where(rx, 0, state.age + 1)
     direct = age < timeout_steps
     # freshest phase of every agent: own table aged one step, or what a neighbour relays
@@ -259,11 +266,13 @@ def agent_update(state: AgentState, prior, meas: OwnMeasurements, inbox: Inbox, 
     n_live = jnp.sum(known, axis=0)
     dtheta = 2.0 * jnp.pi * dt / cp.period
     theta_j = _pick(phase_table, nbr_row) + dtheta * _pick(phase_age, nbr_row)  # predicted to now
+    theta_j = adjoint.barrier(theta_j, one)
     alive_j = _pick(known, nbr_row)
     u, u1, u2 = fc.formation_control_xy(state.theta, theta_j, direct & alive_j, dkf[0:2], dkf[2:4], rel[0:2],
                                         rel[2:4], cp, dt, sharpness)
     theta = fc.oscillator_step(state.theta, theta_j, alive_j, n_live, cp, dt)
     u_psi, _ = fc.yaw_control(meas.psi, dkf[0:2], cp)
+    u = adjoint.barrier(u, one)
     new = AgentState(rel=rel, dkf=dkf, theta=theta, psi=meas.psi, u=u, age=age, phase_table=phase_table,
                      phase_age=phase_age, u_rx=u_rx)
     return new, AgentCommand(u=u, u_psi=u_psi, u1=u1, u2=u2, n_live=n_live, dkf_mode=dinfo.mode)
@@ -381,8 +390,10 @@ def simulate_closed_loop(key, scenario: Scenario, params: Params, cl: ClosedLoop
         coarse time grid; T must be a multiple of it).
     Differentiation (gain tuning): ``remat=True`` makes reverse mode store only each step's
     carry and recompute the step (memory O(T x carry), about 30 % faster here than storing
-    every intermediate); ``smooth_saturation`` p replaces the norm clip s(U, u) by its smooth
-    surrogate (:func:`formation_control.saturate_xy`; None: the exact clip).
+    every intermediate), and places :func:`adjoint.barrier` in each agent's update so that
+    XLA computes the filters' cotangents once (the values do not change);
+    ``smooth_saturation`` p replaces the norm clip s(U, u) by its smooth surrogate
+    (:func:`formation_control.saturate_xy`; None: the exact clip).
     Returns the stacked :class:`LoopRecord` (T, ...) when neither is given, else
     ``(acc, records)`` (acc None without reduce, records None without record); with a
     batch of keys every output has a leading axis B.
@@ -447,6 +458,7 @@ def _loop(first, block_noise, S, scenario: Scenario, params: Params, cl: ClosedL
     occ = visibility.Occluders(jnp.asarray(cl.occluders.circles).reshape(-1, 3), jnp.asarray(cl.occluders.boxes).reshape(-1, 5))
     sp = cl.stereo
     stereo0, noise_rel0 = first
+    cot_one = adjoint.runtime_one(cl.control.rho) if remat else None  # reverse mode: cotangent barriers
 
     def stereo(px, py, tx, ty, psi, nz, alive):
         """Visibility, q_i0 = p_i - p_0 + sigma(range) noise where visible (NaN elsewhere) and
@@ -545,7 +557,7 @@ def _loop(first, block_noise, S, scenario: Scenario, params: Params, cl: ClosedL
                          phase_table=gather_table(msg.phase_table), phase_age=gather_table(msg.phase_age))
         # 4. agents
         ag_new, cmd = agent_update(ag, prior, meas, Inbox(received, nb_msg), index, nbr_row, rel_filter, dkf_filter,
-                                   params.filt, cl.dkf, cl.control, timeout_steps, dt, sharpness, alive)
+                                   params.filt, cl.dkf, cl.control, timeout_steps, dt, sharpness, alive, cot_one)
         # a failed agent keeps its state (the relative filters are kept inside agent_update)
         ag_new = ag_new._replace(**{f: jax.tree_util.tree_map(lambda a, b: jnp.where(alive, a, b), getattr(ag_new, f),
                                                               getattr(ag, f))

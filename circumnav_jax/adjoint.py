@@ -1,0 +1,66 @@
+"""Cotangent barriers: where reverse mode should compute a cotangent once and store it.
+
+Why this exists: in reverse mode through the closed loop, XLA's CPU fusion copies a cheap
+elementwise computation into every kernel that reads it. The adjoint of a Kalman update
+reads the cotangents of its outputs many times, so the adjoint of the whole update was
+recomputed inside each of a dozen kernels (fusions of 1,500+ operations each, one per
+input cotangent). A division is one of the operations XLA will not duplicate, so dividing a
+cotangent by a runtime 1 makes XLA compute it once, store it, and let the kernels read it.
+
+:func:`barrier` is the identity in the forward pass (the values flown and simulated do not
+change) and divides the cotangents of its floating-point leaves by ``one`` in the backward
+pass. ``one`` must be exactly 1 and unknown to the compiler: :func:`runtime_one` makes it
+from a traced input. x / 1 is exact in IEEE arithmetic, so the derivative is unchanged; only
+the order of the sums XLA emits can move it in the last bits.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+__all__ = ["barrier", "runtime_one"]
+
+
+def _is_float(x) -> bool:
+    return jnp.issubdtype(jnp.result_type(x), jnp.floating)
+
+
+@jax.custom_vjp
+def _barrier(xs, one):
+    return xs
+
+
+def _barrier_fwd(xs, one):
+    return xs, one
+
+
+def _barrier_bwd(one, g):
+    return tuple(t / one.astype(t.dtype) for t in g), jnp.zeros_like(one)
+
+
+_barrier.defvjp(_barrier_fwd, _barrier_bwd)
+
+
+def barrier(tree, one):
+    """``tree`` unchanged; in reverse mode each floating-point leaf's cotangent is divided by
+    ``one`` (see the module docstring). ``one`` None: a no-op (the default everywhere the
+    loop is not differentiated, e.g. onboard)."""
+    if one is None:
+        return tree
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    idx = [i for i, leaf in enumerate(leaves) if _is_float(leaf)]
+    if not idx:
+        return tree
+    out = _barrier(tuple(jnp.asarray(leaves[i]) for i in idx), jnp.asarray(one))
+    for i, v in zip(idx, out):
+        leaves[i] = v
+    return jax.tree_util.tree_unflatten(treedef, leaves)
+
+
+def runtime_one(x):
+    """Exactly 1.0, as 1 + 0 x: a value the compiler cannot fold when ``x`` is a traced input
+    (if ``x`` is a constant it folds to the literal 1 and the barriers do nothing, harmlessly).
+    ``x`` must be finite (0 * inf is NaN)."""
+    x = jnp.asarray(x)
+    return 1.0 + 0.0 * jnp.sum(x)
