@@ -22,8 +22,8 @@ import jax.numpy as jnp
 __all__ = ["barrier", "runtime_one"]
 
 
-def _is_float(x) -> bool:
-    return jnp.issubdtype(jnp.result_type(x), jnp.floating)
+def _is_float(x) -> bool:  # a traced or device float array (Python and NumPy constants have no cotangent)
+    return isinstance(x, jax.Array) and jnp.issubdtype(x.dtype, jnp.floating)
 
 
 @jax.custom_vjp
@@ -43,8 +43,8 @@ _barrier.defvjp(_barrier_fwd, _barrier_bwd)
 
 
 def barrier(tree, one):
-    """``tree`` unchanged; in reverse mode each floating-point leaf's cotangent is divided by
-    ``one`` (see the module docstring). ``one`` None: a no-op (the default everywhere the
+    """``tree`` unchanged; in reverse mode each floating-point JAX array leaf's cotangent is
+    divided by ``one`` (see the module docstring); other leaves pass through untouched. ``one`` None: a no-op (the default everywhere the
     loop is not differentiated, e.g. onboard)."""
     if one is None:
         return tree

@@ -27,7 +27,7 @@ from typing import Callable, NamedTuple
 
 import jax.numpy as jnp
 
-from . import smallmat as sm
+from . import adjoint, smallmat as sm
 from .scenario import RelFilterParams
 
 __all__ = [
@@ -127,22 +127,23 @@ def predict(x, P, u, q, dt):
     return xb, Pm
 
 
-def joseph_update(xb, Pm, z, H, R):
+def joseph_update(xb, Pm, z, H, R, cotangent_one=None):
     """eq:correctKFM in Joseph form, symmetrised (upper triangle computed, mirrored).
 
     K = P^- H' (H P^- H' + R)^-1, xhat = xbar + K (z - H xbar),
     P^+ = (I - K H) P^- (I - K H)' + K R K'.
-    Returns (xhat, P^+, innovation, S, S^-1) as nested lists.
+    Returns (xhat, P^+, innovation, S, S^-1) as nested lists. ``cotangent_one``: a runtime
+    1 for :func:`adjoint.barrier` at S^-1, K and M (reverse mode only; the values do not change).
     """
     PHt = sm.mm(Pm, sm.T(H))
     S = sm.add(sm.mm(H, PHt), R)
-    Si = sm.inv3_sym(S)
-    K = sm.mm(PHt, Si)
+    Si = adjoint.barrier(sm.inv3_sym(S), cotangent_one)
+    K = adjoint.barrier(sm.mm(PHt, Si), cotangent_one)
     innov = [z[m] - sm.mm(H, sm.vec(xb))[m][0] for m in range(3)]
     xs = [xb[i] + sm.mm(K, sm.vec(innov))[i][0] for i in range(4)]
     # (I - K H) P^- (I - K H)' + K R K' = M - (M H') K' + K R K' with M = (I - K H) P^- = P^- - K (P^- H')',
     # the same Joseph form factored to reuse P^- H' (exact for any gain K, not only the optimal one)
-    M = sm.sub(Pm, sm.mm(K, sm.T(PHt)))
+    M = adjoint.barrier(sm.sub(Pm, sm.mm(K, sm.T(PHt))), cotangent_one)
     MHt = sm.mm(M, sm.T(H))
     KR = sm.mm(K, R)
     Ps = [[None] * 4 for _ in range(4)]
@@ -249,7 +250,10 @@ def _make_flat_step(dt: float, inflate: bool, compensate: bool):
         P = [[None] * 4 for _ in range(4)]
         for n, (i, j) in enumerate(_UPPER):
             P[i][j] = P[j][i] = flat[4 + n]
-        xb, Pm = predict(x, P, u_s, [q[i] for i in range(4)], dt)
+        # reverse mode: cotangent barriers (adjoint.py) at the prior, the measurement and
+        # inside the update; a no-op for the values, and folded away when q is a constant
+        one = adjoint.runtime_one(q)
+        xb, Pm = adjoint.barrier(predict(x, P, u_s, [q[i] for i in range(4)], dt), one)
 
         k = k_prev + 1.0
         dd = dl[0] * dl[0] + dl[1] * dl[1]
@@ -271,7 +275,8 @@ def _make_flat_step(dt: float, inflate: bool, compensate: bool):
             r0 = r0 + (sig_d[0] * (m0 * m0 + Pm[0][0]) + sig_d[1] * (m1 * m1 + Pm[1][1])
                        + 0.5 * (sig_d[0] * sig_d[0] + sig_d[1] * sig_d[1]))
         R = [[r0, sm.ZERO, sm.ZERO], [sm.ZERO, sig[1], sm.ZERO], [sm.ZERO, sm.ZERO, sig[2]]]
-        xs, Ps, innov, S, Si = joseph_update(xb, Pm, z, H, R)
+        z, H, R = adjoint.barrier((z, H, R), one)
+        xs, Ps, innov, S, Si = joseph_update(xb, Pm, z, H, R, one)
         if compensate:
             xs, Ps = _errors_in_variables_correction(xs, Ps, dl, [sig_d[0], sig_d[1]], r0)
         nis = sm.quad_form(innov, Si)
