@@ -38,7 +38,7 @@ from typing import Callable, NamedTuple
 
 import jax.numpy as jnp
 
-from . import smallmat as sm
+from . import adjoint, smallmat as sm
 
 __all__ = ["DkfParams", "DkfState", "DkfNeighbours", "DkfInputs", "DkfInfo", "TargetFilter",
            "MODE_DIRECT", "MODE_INDIRECT", "MODE_CONSENSUS_ONLY", "MODE_PREDICT_ONLY",
@@ -252,9 +252,13 @@ def _make_flat_update(mode: str):
         Rinv = sm.scale(has_meas.astype(dtype), sm.inv2(R))
         # consensus on the indirect priors xbar^j_i0 = xbar^j_j0 + xhat_ij, P^j = P^-_j0 + P^+_ij
         eye4_up = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0, 0.0, 1.0)
-        Pj = sm.sym_from_upper([jnp.where(ok, a + b, e) for a, b, e in zip(nb.P_prior, nb.P_rel, eye4_up)], 4)
+        # reverse mode: a cotangent barrier (adjoint.py) at the indirect priors, whose
+        # cotangents every neighbour input reads (a no-op for the values)
+        Pj_up, xbar_j = adjoint.barrier(([jnp.where(ok, a + b, e) for a, b, e in zip(nb.P_prior, nb.P_rel, eye4_up)],
+                                         [jnp.where(ok, a + b, 0.0) for a, b in zip(nb.x_prior, nb.x_rel)]),
+                                        adjoint.runtime_one(params.q))
+        Pj = sm.sym_from_upper(Pj_up, 4)
         Pj_inv = sm.scale(w_ok, sm.inv4_sym(Pj))
-        xbar_j = [jnp.where(ok, a + b, 0.0) for a, b in zip(nb.x_prior, nb.x_rel)]
         innov = [z[0] - xp[0], z[1] - xp[1]]
         Pm_inv = sm.inv4_sym(Pm)
 
