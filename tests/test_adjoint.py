@@ -28,14 +28,17 @@ def test_barrier_is_the_identity_with_the_same_derivative():
     assert " divide(" in hlo
 
 
-def test_tuning_gradient_unchanged_by_the_barriers():
-    """remat=True (barriers on) vs remat=False (none, every intermediate stored): the same
-    gradient up to the order of XLA's sums (relative 1e-12 on a 1 s, 2-trial problem)."""
+def test_tuning_gradient_unchanged_by_the_barriers(monkeypatch):
+    """The tuner's gradient with the barriers (closed loop, relative filters, DKF) and with
+    adjoint.barrier replaced by the identity: the same up to the order of XLA's sums
+    (relative 1e-12 on a 1 s, 2-trial problem)."""
     prob = tu.problem(horizon_s=1.0)
     names = ("kp", "kv", "k_rho", "U1", "a", "q_scale")
     grads = []
-    for remat in (True, False):
-        tn = tu.Tuner(prob, names, 2, remat=remat, devices=jax.devices()[:1])
+    for on in (True, False):
+        if not on:
+            monkeypatch.setattr(adjoint, "barrier", lambda tree, one: tree)
+        tn = tu.Tuner(prob, names, 2, devices=jax.devices()[:1])
         loss, g, _ = tn.loss_and_grad(tn.z0() + 0.03, tn.keys(jax.random.PRNGKey(5), 2))
         grads.append(g)
     assert np.all(np.abs(grads[0]) > 0)
