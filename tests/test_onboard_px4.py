@@ -486,18 +486,11 @@ def test_demo_cli_real_time_handshake():
         assert link.telemetry_age()[0] < 0.2
     finally:
         proc.send_signal(signal.SIGINT)
-        # keep streaming while the vehicle shuts down: on a loaded 2-core machine (XLA
-        # compiling in the other test worker) its SIGINT handler can run over a second
-        # late, and a silent second is, correctly, an offboard loss (COM_OF_LOSS_T)
-        deadline = time.monotonic() + 10.0
-        while proc.poll() is None and time.monotonic() < deadline:
-            link.heartbeat_if_due()
-            link.hold_setpoint(z_enu=1.0)
-            link.poll()
-            time.sleep(0.05)
-        if proc.poll() is None:
+        try:
+            out, _ = proc.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
             proc.kill()
-        out, _ = proc.communicate()
+            out, _ = proc.communicate()
         link.close()
     assert "armed in OFFBOARD" in out and "final: mode OFFBOARD armed True" in out, out
 

@@ -69,6 +69,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import signal
 import sys
 import time
 from collections import Counter
@@ -475,6 +476,14 @@ def main(argv=None) -> int:
     t_next = t0
     shown = 0
     print(f"test vehicle sysid {args.sysid} -> {args.host}:{args.port} ({args.rate:g} Hz)", flush=True)
+
+    def stop(signum, frame):  # SIGINT or SIGTERM: print the final state and exit
+        raise KeyboardInterrupt
+
+    # installed explicitly: a process started as a background job of a non-interactive shell
+    # inherits SIGINT ignored, and Python then installs no KeyboardInterrupt handler
+    signal.signal(signal.SIGINT, stop)
+    signal.signal(signal.SIGTERM, stop)
     try:
         while args.duration is None or time.monotonic() - t0 < args.duration:
             now = time.monotonic()
