@@ -13,11 +13,11 @@ pass. ``one`` must be exactly 1 and unknown to the compiler: :func:`runtime_one`
 from a traced input. x / 1 is exact in IEEE arithmetic, so the derivative is unchanged; only
 the order of the sums XLA emits can move it in the last bits.
 
-Where they are: in :func:`closed_loop.agent_update` under ``remat=True`` (the relative
-filters' and the DKF's outputs, the DKF prior, the neighbours' phases, the command), in the
-relative filters' flat step (the prior, the measurement, S^-1, K and M of the Joseph update)
-and at the DKF's indirect priors. The filters take ``one`` from their process-noise
-parameters, so their barriers act whenever those are traced (and fold away otherwise).
+Where they are: in :func:`closed_loop.agent_update` (the relative filters' and the DKF's
+outputs, the DKF prior, the neighbours' phases, the command), in the relative filters' flat
+step (the prior, the measurement, S^-1, K and M of the Joseph update) and at the DKF's
+indirect priors. Each takes ``one`` from its own parameters (the control radius, the process
+noise), so the barriers act whenever those are traced and fold away when they are constants.
 """
 
 from __future__ import annotations
@@ -51,7 +51,7 @@ _barrier.defvjp(_barrier_fwd, _barrier_bwd)
 def barrier(tree, one):
     """``tree`` unchanged; in reverse mode each floating-point JAX array leaf's cotangent is
     divided by ``one`` (see the module docstring); other leaves pass through untouched.
-    ``one`` None: a no-op (the default where nothing is differentiated, e.g. onboard)."""
+    ``one`` None: a no-op."""
     if one is None:
         return tree
     leaves, treedef = jax.tree_util.tree_flatten(tree)

@@ -212,7 +212,7 @@ def agent_predict(state: AgentState, meas: OwnMeasurements, index, dkf_filter: T
 
 def agent_update(state: AgentState, prior, meas: OwnMeasurements, inbox: Inbox, index, nbr_row,
                  rel_filter: RelativeFilter, dkf_filter: TargetFilter, filt_params, dkfp: DkfParams,
-                 cp: fc.ControlParams, timeout_steps, dt: float, sharpness=None, running=None, cotangent_one=None):
+                 cp: fc.ControlParams, timeout_steps, dt: float, sharpness=None, running=None):
     """Step 4 for agent i (``index``; ``nbr_row``: the slots of its M neighbours), from its own
     data only: relative filters, DKF update, liveness, oscillator, formation and yaw control.
 
@@ -228,11 +228,11 @@ def agent_update(state: AgentState, prior, meas: OwnMeasurements, inbox: Inbox, 
     it computes from them (recorded, never flown) uses the kept state; the caller freezes
     the rest. Freezing the filters here, before the DKF and the controller read them, also
     lets XLA compute the filter update once instead of once per kernel that reads it.
-    ``cotangent_one`` (differentiation only; None onboard): a runtime 1 for
-    :func:`adjoint.barrier` at the relative filters' and the DKF's outputs, the DKF prior,
-    the neighbours' phases and the command; the values do not change.
+    Reverse mode: :func:`adjoint.barrier` at the relative filters' and the DKF's outputs,
+    the DKF prior, the neighbours' phases and the command (a no-op for the values; folded
+    away when the control parameters are constants).
     """
-    one = cotangent_one
+    one = adjoint.runtime_one(cp.rho)
     rx = inbox.received
     msg = inbox.msg
     u_rx = tuple(jnp.where(rx, a, b) for a, b in zip(msg.u_prev, state.u_rx))
@@ -390,9 +390,7 @@ def simulate_closed_loop(key, scenario: Scenario, params: Params, cl: ClosedLoop
         coarse time grid; T must be a multiple of it).
     Differentiation (gain tuning): ``remat=True`` makes reverse mode store only each step's
     carry and recompute the step (memory O(T x carry), about 30 % faster here than storing
-    every intermediate), and places :func:`adjoint.barrier` in each agent's update so that
-    XLA computes the filters' cotangents once (the values do not change);
-    ``smooth_saturation`` p replaces the norm clip s(U, u) by its smooth surrogate
+    every intermediate); ``smooth_saturation`` p replaces the norm clip s(U, u) by its smooth surrogate
     (:func:`formation_control.saturate_xy`; None: the exact clip).
     Returns the stacked :class:`LoopRecord` (T, ...) when neither is given, else
     ``(acc, records)`` (acc None without reduce, records None without record); with a
@@ -458,7 +456,6 @@ def _loop(first, block_noise, S, scenario: Scenario, params: Params, cl: ClosedL
     occ = visibility.Occluders(jnp.asarray(cl.occluders.circles).reshape(-1, 3), jnp.asarray(cl.occluders.boxes).reshape(-1, 5))
     sp = cl.stereo
     stereo0, noise_rel0 = first
-    cot_one = adjoint.runtime_one(cl.control.rho) if remat else None  # reverse mode: cotangent barriers
 
     def stereo(px, py, tx, ty, psi, nz, alive):
         """Visibility, q_i0 = p_i - p_0 + sigma(range) noise where visible (NaN elsewhere) and
@@ -557,7 +554,7 @@ def _loop(first, block_noise, S, scenario: Scenario, params: Params, cl: ClosedL
                          phase_table=gather_table(msg.phase_table), phase_age=gather_table(msg.phase_age))
         # 4. agents
         ag_new, cmd = agent_update(ag, prior, meas, Inbox(received, nb_msg), index, nbr_row, rel_filter, dkf_filter,
-                                   params.filt, cl.dkf, cl.control, timeout_steps, dt, sharpness, alive, cot_one)
+                                   params.filt, cl.dkf, cl.control, timeout_steps, dt, sharpness, alive)
         # a failed agent keeps its state (the relative filters are kept inside agent_update)
         ag_new = ag_new._replace(**{f: jax.tree_util.tree_map(lambda a, b: jnp.where(alive, a, b), getattr(ag_new, f),
                                                               getattr(ag, f))

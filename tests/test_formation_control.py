@@ -101,8 +101,7 @@ def test_yaw_error_is_wrapped_across_pi():
 def test_controller_signatures_take_no_truth():
     allowed = {"state", "prior", "meas", "inbox", "index", "nbr_row", "rel_filter", "dkf_filter", "filt_params",
                "dkfp", "cp", "timeout_steps", "dt", "sharpness",
-               "running",  # the simulator's failure flag: only a stopped agent's own filters are kept
-               "cotangent_one"}  # exactly 1.0 (reverse-mode barriers), no data
+               "running"}  # the simulator's failure flag: only a stopped agent's own filters are kept
     assert set(inspect.signature(cl.agent_update).parameters) <= allowed
     assert set(cl.OwnMeasurements._fields) == {"d", "delta", "psi", "q", "R_q"}
     assert set(cl.Message._fields) == {"theta", "u_prev", "delta", "prior", "q", "R_q", "phase_table", "phase_age"}
