@@ -14,10 +14,17 @@ from a traced input. x / 1 is exact in IEEE arithmetic, so the derivative is unc
 the order of the sums XLA emits can move it in the last bits.
 
 Where they are: in :func:`closed_loop.agent_update` (the relative filters' and the DKF's
-outputs, the DKF prior, the neighbours' phases, the command), in the relative filters' flat
-step (the prior, the measurement, S^-1, K and M of the Joseph update) and at the DKF's
-indirect priors. Each takes ``one`` from its own parameters (the control radius, the process
-noise), so the barriers act whenever those are traced and fold away when they are constants.
+outputs, the DKF prior, the neighbours' phases, the command), at the UWB links' end points
+in the closed-loop step, in the relative filters' flat step (the prior, the measurement,
+S^-1, K and M of the Joseph update) and in the DKF update (the indirect priors; in the
+covariance intersection, the two information matrices and the fused information vector).
+Each takes ``one`` from its own parameters (the control radius, the process noise), so the
+barriers act whenever those are traced and fold away when they are constants.
+
+The same problem has two other remedies elsewhere: the symmetric inverses of
+:mod:`smallmat` carry their derivative written out (dY = -Y dX Y, far fewer operations
+than autodiff through the closed form), and under ``remat`` the closed loop saves the two
+forward values that many adjoint kernels recompute (``closed_loop.REMAT_SAVED``).
 """
 
 from __future__ import annotations

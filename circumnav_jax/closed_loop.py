@@ -28,6 +28,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.ad_checkpoint import checkpoint_name
 
 from . import adjoint, formation_control as fc, random_streams as rs, uwb_preprocessing, visibility
 from .event_triggered_dkf import DkfParams, FlatNeighbours, TargetFilter, ci_dkf
@@ -37,7 +38,14 @@ from .scenario import Params, Scenario
 
 __all__ = ["TargetPath", "CommParams", "ClosedLoopParams", "default_closed_loop_params", "waypoint_reference",
            "Message", "AgentState", "OwnMeasurements", "Inbox", "AgentCommand", "agent_predict", "agent_update",
-           "LoopNoise", "draw_loop_noise", "draw_step_noise", "simulate_closed_loop", "run_closed_loop", "LoopRecord"]
+           "LoopNoise", "draw_loop_noise", "draw_step_noise", "simulate_closed_loop", "run_closed_loop", "LoopRecord",
+           "REMAT_SAVED"]
+
+# Under ``remat=True`` reverse mode stores, besides each step's carry, these named values of
+# the step: the visibility mask and the UWB ranges after Algorithm 1. Each is cheap to store
+# and read by many kernels of the step's adjoint, which otherwise all recompute it (the
+# occlusion tests; the 20-sample preprocessing chain).
+REMAT_SAVED = ("visibility", "uwb_range")
 
 
 class TargetPath(NamedTuple):
@@ -389,8 +397,9 @@ def simulate_closed_loop(key, scenario: Scenario, params: Params, cl: ClosedLoop
       record: None, or ``record(view) -> pytree`` stored every ``record_every`` steps (a
         coarse time grid; T must be a multiple of it).
     Differentiation (gain tuning): ``remat=True`` makes reverse mode store only each step's
-    carry and recompute the step (memory O(T x carry), about 30 % faster here than storing
-    every intermediate); ``smooth_saturation`` p replaces the norm clip s(U, u) by its smooth surrogate
+    carry (and the two small values named in :data:`REMAT_SAVED`) and recompute the step
+    (memory O(T x carry), about 30 % faster here than storing every intermediate);
+    ``smooth_saturation`` p replaces the norm clip s(U, u) by its smooth surrogate
     (:func:`formation_control.saturate_xy`; None: the exact clip).
     Returns the stacked :class:`LoopRecord` (T, ...) when neither is given, else
     ``(acc, records)`` (acc None without reduce, records None without record); with a
@@ -460,7 +469,9 @@ def _loop(first, block_noise, S, scenario: Scenario, params: Params, cl: ClosedL
     def stereo(px, py, tx, ty, psi, nz, alive):
         """Visibility, q_i0 = p_i - p_0 + sigma(range) noise where visible (NaN elsewhere) and
         the covariance each assigns to it (the model at the measured range; identity where NaN)."""
-        vis = visibility.is_visible_xy(px, py, psi, tx, ty, occ, sp.fov, sp.max_range) & alive
+        # named: under remat the backward pass reads the mask saved by the forward one (below)
+        vis = checkpoint_name(visibility.is_visible_xy(px, py, psi, tx, ty, occ, sp.fov, sp.max_range) & alive,
+                              "visibility")
         rx, ry = px - tx, py - ty
         sig = sp.sigma0 + sp.k_range * (rx * rx + ry * ry)
         qx = jnp.where(vis, rx + sig * nz[:, 0], jnp.nan)
@@ -534,6 +545,9 @@ def _loop(first, block_noise, S, scenario: Scenario, params: Params, cl: ClosedL
         link_alive = alive[la] & alive[lb]
         ax, ay = px[la] - px[lb], py[la] - py[lb]
         bx, by = px_new[la] - px_new[lb], py_new[la] - py_new[lb]
+        # reverse mode: a cotangent barrier (adjoint.py), so that the adjoint of the R samples is
+        # computed once per link end point rather than once per (end point, link side)
+        ax, ay, bx, by = adjoint.barrier((ax, ay, bx, by), adjoint.runtime_one(cl.control.rho))
         R = gk.shape[1]
         for r in range(R):
             f = (r + 1) / R
@@ -541,7 +555,7 @@ def _loop(first, block_noise, S, scenario: Scenario, params: Params, cl: ClosedL
             raw = jnp.sqrt(sx * sx + sy * sy) + n.uwb_sigma * gk[:, r] + ok[:, r]
             uwb, _ = uwb_preprocessing.sample_step(uwb, jnp.where(link_alive, raw, jnp.nan), params.uwb,
                                                    scenario.uwb_reset_after)
-        d_link = jnp.where(link_alive, uwb.d, jnp.nan)
+        d_link = checkpoint_name(jnp.where(link_alive, uwb.d, jnp.nan), "uwb_range")
         delta = (px_new - px + n.vio_sigma * muk[:, 0], py_new - py + n.vio_sigma * muk[:, 1])
         q, Rq, vis = stereo(px_new, py_new, xt_new[0], xt_new[1], psi, snk, alive)
         meas = OwnMeasurements(d=d_link[link_of.T], delta=delta, psi=psi, q=q, R_q=Rq)
@@ -616,8 +630,8 @@ def _loop(first, block_noise, S, scenario: Scenario, params: Params, cl: ClosedL
     def one_carry(c, x):
         return one(c, x)[0]
 
-    if remat:  # reverse mode stores only each step's carry and recomputes the step
-        one_carry = jax.checkpoint(one_carry)
+    if remat:  # reverse mode stores each step's carry and two small residuals, and recomputes the rest
+        one_carry = jax.checkpoint(one_carry, policy=jax.checkpoint_policies.save_only_these_names(*REMAT_SAVED))
 
     def block(cb, _):
         c, b = cb

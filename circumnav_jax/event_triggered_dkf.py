@@ -252,11 +252,11 @@ def _make_flat_update(mode: str):
         Rinv = sm.scale(has_meas.astype(dtype), sm.inv2(R))
         # consensus on the indirect priors xbar^j_i0 = xbar^j_j0 + xhat_ij, P^j = P^-_j0 + P^+_ij
         eye4_up = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0, 0.0, 1.0)
-        # reverse mode: a cotangent barrier (adjoint.py) at the indirect priors, whose
-        # cotangents every neighbour input reads (a no-op for the values)
+        # reverse mode: cotangent barriers (adjoint.py) at the indirect priors, whose
+        # cotangents every neighbour input reads, and in the CI fusion below (no-ops for the values)
+        one = adjoint.runtime_one(params.q)
         Pj_up, xbar_j = adjoint.barrier(([jnp.where(ok, a + b, e) for a, b, e in zip(nb.P_prior, nb.P_rel, eye4_up)],
-                                         [jnp.where(ok, a + b, 0.0) for a, b in zip(nb.x_prior, nb.x_rel)]),
-                                        adjoint.runtime_one(params.q))
+                                         [jnp.where(ok, a + b, 0.0) for a, b in zip(nb.x_prior, nb.x_rel)]), one)
         Pj = sm.sym_from_upper(Pj_up, 4)
         Pj_inv = sm.scale(w_ok, sm.inv4_sym(Pj))
         innov = [z[0] - xp[0], z[1] - xp[1]]
@@ -282,7 +282,9 @@ def _make_flat_update(mode: str):
             tr_p = Pm[0][0] + Pm[1][1]
             w_m = jnp.where(use_ind & ~own, tr_p / (tr_p + R[0][0] + R[1][1]), 0.0)
             Rw = sm.scale(jnp.where(own, 1.0, w_m), Rinv)
-            Pu_inv = info_update(sm.scale(1.0 - w_m, Pm_inv), Rw)
+            # barriers at the two information matrices and b: each of their cotangents is read
+            # by a dozen adjoint kernels, which otherwise all recompute it
+            Pu_inv = adjoint.barrier(info_update(sm.scale(1.0 - w_m, Pm_inv), Rw), one)
             Pu = sm.inv4_sym(Pu_inv)
             g = mv(Rw, innov)
             xu = [xp[i] + Pu[i][0] * g[0] + Pu[i][1] * g[1] for i in range(4)]
@@ -290,11 +292,12 @@ def _make_flat_update(mode: str):
             w_j = w_ok / (Pj[0][0] + Pj[1][1] + Pj[2][2] + Pj[3][3])
             tot = w_self + jnp.sum(w_j, 0)
             w_self, w_j = w_self / tot, w_j / tot
-            P_inv = [[w_self * Pu_inv[i][j] + jnp.sum(w_j * Pj_inv[i][j], 0) for j in range(4)] for i in range(4)]
+            P_inv = adjoint.barrier([[w_self * Pu_inv[i][j] + jnp.sum(w_j * Pj_inv[i][j], 0) for j in range(4)]
+                                     for i in range(4)], one)
             P = sm.inv4_sym(P_inv)
             a_self = mv(Pu_inv, xu)
             a_j = mv(Pj_inv, xbar_j)
-            b = [w_self * a_self[i] + jnp.sum(w_j * a_j[i], 0) for i in range(4)]
+            b = adjoint.barrier([w_self * a_self[i] + jnp.sum(w_j * a_j[i], 0) for i in range(4)], one)
             x = mv(P, b)
         else:
             # eq:updateDKF

@@ -14,6 +14,7 @@ Entries are jax scalars (or arrays that broadcast), Python floats, or the int ``
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 __all__ = ["ZERO", "mm", "T", "add", "sub", "scale", "inv2", "inv3_sym", "inv4_sym", "sym_from_upper", "upper",
@@ -103,7 +104,7 @@ def inv2(S):
 
 
 
-def inv3_sym(S):
+def _inv3_sym_cofactors(S):
     """Inverse of a symmetric 3x3 by cofactors (entries above the diagonal are used)."""
     a, b, c = S[0][0], S[0][1], S[0][2]
     e, f, i = S[1][1], S[1][2], S[2][2]
@@ -119,7 +120,7 @@ def inv3_sym(S):
             [c02 * idet, c12 * idet, c22 * idet]]
 
 
-def inv4_sym(M):
+def _inv4_sym_blocks(M):
     """Inverse of a symmetric 4x4 (invertible leading 2x2 block, e.g. SPD) by 2x2 blocks and
     the Schur complement S = D - B' A^-1 B; only the upper triangle is computed and the
     result is exactly symmetric: [[A^-1 + X S^-1 X', -X S^-1], [., S^-1]] with X = A^-1 B."""
@@ -145,6 +146,44 @@ def inv4_sym(M):
     out[2][2], out[2][3], out[3][3] = Si[0][0], Si[0][1], Si[1][1]
     out[3][2] = out[2][3]
     return out
+
+
+def _symmetric_inverse(n: int, inverse):
+    """``inverse`` (a closed form on the upper triangle of a symmetric n x n) with its
+    derivative written out, dY = -Y dX Y (Y = X^-1), instead of the derivative of every
+    step of the closed form.
+
+    The values are those of ``inverse``. The derivative is the exact derivative of the
+    inverse: it equals autodiff of the closed form up to rounding, in a fraction of the
+    operations (reverse mode transposes it into X_bar = -Y Y_bar Y). A custom JVP, so both
+    forward and reverse mode work."""
+    idx = [(i, j) for i in range(n) for j in range(i, n)]
+
+    @jax.custom_jvp
+    def on_upper(u):
+        return tuple(upper(inverse(sym_from_upper(u, n))))
+
+    @on_upper.defjvp
+    def on_upper_jvp(primals, tangents):
+        (u,), (du,) = primals, tangents
+        y = on_upper(u)
+        Y, dX = sym_from_upper(y, n), sym_from_upper(du, n)
+        YdX = mm(Y, dX)
+        return y, tuple(-sum(YdX[i][k] * Y[k][j] for k in range(n)) for i, j in idx)
+
+    def inv(M):
+        # one common shape and dtype for the entries (structural zeros become float zeros;
+        # the cotangents of broadcast entries are summed back by the broadcast's transpose)
+        u = [M[i][j] for i, j in idx]
+        dtype = jnp.result_type(*u)
+        return sym_from_upper(on_upper(tuple(jnp.broadcast_arrays(*[jnp.asarray(e, dtype) for e in u]))), n)
+
+    inv.__doc__ = inverse.__doc__ + "\n\n    Derivative: dY = -Y dX Y, written out (:func:`_symmetric_inverse`)."
+    return inv
+
+
+inv3_sym = _symmetric_inverse(3, _inv3_sym_cofactors)
+inv4_sym = _symmetric_inverse(4, _inv4_sym_blocks)
 
 
 def upper(A):

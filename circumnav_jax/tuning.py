@@ -25,7 +25,8 @@ Where the loop is not differentiable:
   equations). The expected loss is smooth in the parameters, the pathwise gradient ignores
   the jumps; :func:`Tuner.evaluate` reports the exact loss (p = None, what flies) beside the
   surrogate so the gap is measured, and held-out results use the exact loss.
-Reverse mode stores one carry a step (``remat``): memory O(T x trials x carry).
+Reverse mode stores one carry a step (``remat``; plus the step's visibility mask and UWB
+ranges, ``closed_loop.REMAT_SAVED``): memory O(T x trials x carry).
 
 Two parameters have no pathwise gradient in the default loop: k_psi (yaw acts only through
 visibility) and epsilon (the default covariance-intersection DKF does not use it; tune it
