@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import time
@@ -227,6 +228,10 @@ def cmd_bench(args) -> int:
             big = [row for row in r["scaling"] if row["trials"] >= 100000]
             if big:
                 r["peak_memory_gib_1e5_trials"] = big[0]["peak_rss_gib"]
+    if args.tuning_horizon > 0:
+        from . import tuning
+
+        r["tuning"] = tuning.grad_cost(args.tuning_horizon, args.tuning_trials, args.tuning_repeats, dtype=dtype)
     r["seconds_total"] = time.perf_counter() - t0
     if args.json:
         _print_json(r)
@@ -238,6 +243,11 @@ def cmd_bench(args) -> int:
             print(f"closed loop N = {n}: {c['trial_steps_per_s'] / 1e3:.0f} k trial-steps/s, "
                   f"{c['ratio_vs_numpy']:.1f}x NumPy batched, {c['ratio_vs_filterpy']:.0f}x filterpy loop, "
                   f"compile {c['compile_seconds']:.1f} s")
+        if "tuning" in r:
+            c = r["tuning"]
+            print(f"tuning gradient step ({c['trials']} trials x {c['steps']} steps): {c['grad_step_seconds_median']:.3f} s"
+                  f" = {c['grad_cost_ratio']:.2f}x a forward evaluation ({c['forward_seconds_median']:.3f} s; "
+                  f"medians of {c['repeats']}, interleaved)")
     return 0
 
 
@@ -410,6 +420,11 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--closed-loop-steps", type=_positive_int, default=600)
     b.add_argument("--scaling", default="100,1000,10000,100000",
                    help="trial counts of the closed-loop scaling runs (comma-separated, or 'none')")
+    b.add_argument("--tuning-horizon", type=_nonnegative_seconds, default=0.0,
+                   help="seconds of the tuner's gradient-vs-forward section (60: the tuning issue's size; 0 skips it)")
+    b.add_argument("--tuning-trials", type=_positive_int, default=64)
+    b.add_argument("--tuning-repeats", type=_positive_int, default=12,
+                   help="gradient steps and forward evaluations, interleaved (medians)")
     b.set_defaults(func=cmd_bench)
 
     e = sub.add_parser("export", help="serialise one agent's step functions (jax.export) for the onboard runtime")
@@ -495,6 +510,13 @@ def _positive_int(v: str) -> int:
     if i < 1:
         raise argparse.ArgumentTypeError(f"must be a positive integer, got {v}")
     return i
+
+
+def _nonnegative_seconds(v: str) -> float:
+    x = float(v)
+    if not (x >= 0 and math.isfinite(x)):
+        raise argparse.ArgumentTypeError(f"must be a finite number of seconds >= 0, got {v}")
+    return x
 
 
 def main(argv=None) -> int:

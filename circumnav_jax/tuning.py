@@ -417,6 +417,40 @@ class Tuner:
         return float(np.mean(np.asarray(loss))), np.asarray(g), np.asarray(terms)
 
 
+def grad_cost(horizon_s: float = 60.0, trials: int = 64, repeats: int = 12, names=TuneConfig.names,
+              scenario: str = "circumnavigation", dtype=np.float64) -> dict:
+    """The tuner's gradient step against its forward evaluation, in one process.
+
+    ``repeats`` gradient steps (fresh trials each, as in :func:`tune`) alternate with as many
+    forward evaluations of ``trials`` trials (the surrogate loss, as in the validation), so
+    both see the same machine state; medians. Compiles first (not timed). The ratio is the
+    one :func:`tune` reports as ``grad_cost_ratio``, here without the optimiser around it.
+    """
+    if repeats < 1:
+        raise ValueError(f"repeats must be >= 1, got {repeats}")
+    prob = problem(scenario, horizon_s, dtype=dtype)
+    tuner = Tuner(prob, names, trials)
+    z = tuner.z0()
+    t0 = time.perf_counter()
+    tuner.warm_up(z)
+    compile_s = time.perf_counter() - t0
+    key_fwd = jax.random.PRNGKey(1)
+    g_s, f_s = [], []
+    for r in range(repeats):
+        keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(0), r), trials)
+        t0 = time.perf_counter()
+        tuner.loss_and_grad(z, keys)
+        g_s.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        tuner.evaluate(z, key_fwd, trials, smooth=True)
+        f_s.append(time.perf_counter() - t0)
+    g, f = float(np.median(g_s)), float(np.median(f_s))
+    return {"horizon_s": float(horizon_s), "trials": int(trials), "steps": prob.scenario.n_steps,
+            "names": list(tuner.names), "devices": tuner.n_devices, "repeats": int(repeats),
+            "grad_step_seconds_median": g, "forward_seconds_median": f, "grad_cost_ratio": g / f,
+            "grad_step_seconds": g_s, "forward_seconds": f_s, "compile_seconds": compile_s}
+
+
 def paired_improvement(j_default, j_tuned, level: float = 0.95) -> dict:
     """Improvement (mean J_default - mean J_tuned) / mean J_default on paired trials, with a
     delta-method CI of the ratio: se = sd(d - R J_default) / (sqrt(n) mean J_default)."""

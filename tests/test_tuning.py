@@ -134,3 +134,16 @@ def test_tuned_file_applies_and_is_checked(tmp_path):
             tu.load_tuned(str(p))
     with pytest.raises(FileNotFoundError, match="not found"):
         tu.load_tuned(str(tmp_path / "missing.json"))
+
+
+def test_grad_cost_measures_both_interleaved(enable_x64):
+    """circumnav bench --tuning-horizon: the tuner's gradient step and forward evaluation,
+    timed alternately; the ratio is the one of the medians (structure only: no timing is
+    asserted)."""
+    r = tu.grad_cost(horizon_s=1.0, trials=2, repeats=3, names=("kp", "kv"))
+    assert r["steps"] == 10 and r["trials"] == 2 and r["names"] == ["kp", "kv"]
+    assert len(r["grad_step_seconds"]) == len(r["forward_seconds"]) == 3
+    assert r["grad_cost_ratio"] == r["grad_step_seconds_median"] / r["forward_seconds_median"]
+    assert all(t > 0 for t in r["grad_step_seconds"] + r["forward_seconds"])
+    with pytest.raises(ValueError, match="repeats"):
+        tu.grad_cost(horizon_s=1.0, trials=2, repeats=0)
