@@ -5,7 +5,6 @@ the residuals the closed loop saves under remat. Each: the same values, the same
 import jax
 import jax.numpy as jnp
 import numpy as np
-
 import pytest
 
 from circumnav_jax import adjoint, closed_loop
@@ -33,27 +32,22 @@ def test_barrier_is_the_identity_with_the_same_derivative():
     assert " divide(" in hlo
 
 
+def _tuner_grad(names=("kp", "kv", "k_rho", "U1", "a", "q_scale")):
+    """The tuner's gradient on a 1 s, 2-trial problem (traced afresh: monkeypatches apply)."""
+    prob = tu.problem(horizon_s=1.0)
+    tn = tu.Tuner(prob, names, 2, devices=jax.devices()[:1])
+    return tn.loss_and_grad(tn.z0() + 0.03, tn.keys(jax.random.PRNGKey(5), 2))[1]
+
+
 def test_tuning_gradient_unchanged_by_the_barriers(monkeypatch):
     """The tuner's gradient with the barriers (closed loop, relative filters, DKF) and with
     adjoint.barrier replaced by the identity: the same up to the order of XLA's sums
     (relative 1e-12 on a 1 s, 2-trial problem)."""
-    prob = tu.problem(horizon_s=1.0)
-    names = ("kp", "kv", "k_rho", "U1", "a", "q_scale")
-    grads = []
-    for on in (True, False):
-        if not on:
-            monkeypatch.setattr(adjoint, "barrier", lambda tree, one: tree)
-        tn = tu.Tuner(prob, names, 2, devices=jax.devices()[:1])
-        loss, g, _ = tn.loss_and_grad(tn.z0() + 0.03, tn.keys(jax.random.PRNGKey(5), 2))
-        grads.append(g)
-    assert np.all(np.abs(grads[0]) > 0)
-    np.testing.assert_allclose(grads[0], grads[1], rtol=1e-12, atol=1e-15)
-
-
-def _tuner_grad(names=("kp", "kv", "k_rho", "U1", "a", "q_scale")):
-    prob = tu.problem(horizon_s=1.0)
-    tn = tu.Tuner(prob, names, 2, devices=jax.devices()[:1])
-    return tn.loss_and_grad(tn.z0() + 0.03, tn.keys(jax.random.PRNGKey(5), 2))[1]
+    g_barriers = _tuner_grad()
+    monkeypatch.setattr(adjoint, "barrier", lambda tree, one: tree)
+    g_plain = _tuner_grad()
+    assert np.all(np.abs(g_barriers) > 0)
+    np.testing.assert_allclose(g_barriers, g_plain, rtol=1e-12, atol=1e-15)
 
 
 def test_tuning_gradient_unchanged_by_the_saved_residuals(monkeypatch):
