@@ -1,26 +1,21 @@
 """circumnav-jax: cooperative circumnavigation of a moving target by quadrotors with onboard sensing.
 
+The package is in subpackages by concept; each imports only those below it:
+
+  numerics      small-matrix algebra, polynomial vector maths, cotangent barriers, random streams, angles
+  estimation    Algorithm 1, the relative filters, RLS, the event-triggered DKF and its variants
+  control       the coupled oscillator, the formation controller and the yaw controller
+  agent         one quadrotor, unbatched, what flies: messages, predict/update phases, packing, export
+  sim           scenario, dynamics, sensors, visibility and the open and closed loops (truth and scan)
+  experiment    Monte-Carlo, metrics, the sweep engine and the tuner (each receives a study adapter)
+  studies       the paper's studies: setup, trial, report and sweep adapter of each
+  datasets      MILUV UWB recordings, PX4 ULog files
+  reference     the NumPy oracles (loop-per-trial, from the paper's equations)
+  bench, sitl   benchmarks; software in the loop (world, orchestration, a PX4-like test vehicle)
+  cli           the ``circumnav`` command
+
 Importing the package is cheap and changes no global JAX configuration: x64 is enabled by
-the entry points (CLI, studies), never on import. Submodules are loaded on first use.
+the entry points (CLI, studies), never on import. See docs/layout.md.
 """
 
-from __future__ import annotations
-
-import importlib
-
 __version__ = "0.1.0"
-
-_SUBMODULES = (
-    "scenario", "smallmat", "dynamics", "sensors", "uwb_preprocessing", "relative_kf", "rls",
-    "relative_filters", "simulation", "montecarlo", "metrics", "numpy_reference", "bench", "cli",
-    "stereo", "visibility", "event_triggered_dkf", "centralized_kf", "open_loop_simulation",
-    "cooperative_estimation", "formation_control", "closed_loop", "numpy_reference_loop",
-    "random_streams", "numpy_batched_loop", "bench_closed_loop", "sweep", "studies", "tuning",
-    "detection_input", "miluv", "ulog", "agent_step", "export", "sitl", "sitl_world",
-)
-
-
-def __getattr__(name):
-    if name in _SUBMODULES:
-        return importlib.import_module(f"{__name__}.{name}")
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

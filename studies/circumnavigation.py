@@ -6,7 +6,7 @@ Edit the configuration below and run `python studies/circumnavigation.py`; it is
 
 import sys
 
-from circumnav_jax.cli import main
+from circumnav_jax.cli.main import main
 
 if __name__ == "__main__":
     sys.exit(main(["study", "circumnavigation", "--trials", "200", "--seed", "0",

@@ -6,7 +6,7 @@ Edit the configuration below and run `python studies/dkf_occlusion.py`; it is th
 
 import sys
 
-from circumnav_jax.cli import main
+from circumnav_jax.cli.main import main
 
 if __name__ == "__main__":
     sys.exit(main(["study", "dkf-occlusion", "--trials", "500", "--seed", "0",

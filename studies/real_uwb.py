@@ -8,7 +8,7 @@ CIRCUMNAV_MILUV_DIR to use another copy.
 
 import sys
 
-from circumnav_jax.cli import main
+from circumnav_jax.cli.main import main
 
 if __name__ == "__main__":
     sys.exit(main(["study", "real-uwb", "--trials", "50", "--seed", "0",

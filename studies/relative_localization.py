@@ -6,7 +6,7 @@ same as `circumnav study relative-localization --trials 1000 --seed 0 --out resu
 
 import sys
 
-from circumnav_jax.cli import main
+from circumnav_jax.cli.main import main
 
 if __name__ == "__main__":
     sys.exit(main(["study", "relative-localization", "--trials", "1000", "--seed", "0",

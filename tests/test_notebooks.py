@@ -114,7 +114,7 @@ def test_bias_study_notebook_runs(this_python_kernel, tmp_path):
 
 
 def test_sweeps_notebook_runs(this_python_kernel, tmp_path):
-    from circumnav_jax import sweep
+    from circumnav_jax.experiment import sweep
 
     store_dir = tmp_path / "store"
     store_dir.mkdir()

@@ -5,7 +5,7 @@ piecewise-linear path past occluders (circles: trees, posts); radius 3 m (DESIGN
 outdoors), 30 s a revolution. At t2 = 60 s one quadrotor fails (stops sending and leaves
 the formation's plane); the other two detect it by a 1 s message timeout, re-derive N and G
 and must end on opposite sides. Every agent runs the loop of
-:mod:`circumnav_jax.closed_loop` on its own sensors and its neighbours' messages.
+:mod:`circumnav_jax.sim.closed_loop` on its own sensors and its neighbours' messages.
 
 Two compiled functions: 3 agent slots for the main scenario and the same without a failure,
 8 slots for N = 2..8 without a failure (absent slots have fail_time <= 0).
@@ -36,11 +36,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import metrics, visibility
-from ..closed_loop import ClosedLoopParams, TargetPath, default_closed_loop_params, simulate_closed_loop
-from ..event_triggered_dkf import ci_dkf, event_triggered_dkf
-from ..montecarlo import compile_trials, run_trials
-from ..scenario import Params, Scenario, default_params, validate
+from circumnav_jax.experiment import metrics
+from circumnav_jax.sim import visibility
+from circumnav_jax.sim.closed_loop import ClosedLoopParams, TargetPath, default_closed_loop_params, simulate_closed_loop
+from circumnav_jax.estimation.event_triggered_dkf import ci_dkf, event_triggered_dkf
+from circumnav_jax.experiment.montecarlo import compile_trials, run_trials
+from circumnav_jax.sim.scenario import Params, Scenario, default_params, validate
 
 __all__ = ["StudyConfig", "default_scenario", "scenario_params", "trial", "run", "main_summary"]
 
@@ -199,7 +200,7 @@ def _summary(res: dict, has_failure: bool) -> dict:
 def run(config: StudyConfig = StudyConfig(), out_dir: str | None = None, scenario: Scenario | None = None,
         params: Params | None = None, figures: bool = True, adjust=None) -> dict:
     """Run the study; ``adjust(params, cl) -> (params, cl)`` changes every run's arguments
-    (e.g. :func:`circumnav_jax.tuning.apply_tuned` with a tuned-parameter file)."""
+    (e.g. :func:`circumnav_jax.experiment.tuning.apply_tuned` with a tuned-parameter file)."""
     t0 = time.perf_counter()
     adjust = adjust or (lambda p, c: (p, c))
     params = params or default_params()
@@ -254,7 +255,7 @@ def run(config: StudyConfig = StudyConfig(), out_dir: str | None = None, scenari
     if out_dir is not None:
         os.makedirs(out_dir, exist_ok=True)
         if figures:
-            from . import circumnavigation_report as rep
+            from circumnav_jax.studies import circumnavigation_report as rep
 
             summary["figures"] = rep.write_figures(out_dir, raw, sc3)
             rep.write_report(out_dir, summary)

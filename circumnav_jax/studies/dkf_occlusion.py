@@ -41,15 +41,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import centralized_kf, metrics
-from ..cooperative_estimation import relative_inputs, relative_step, target_step
-from ..event_triggered_dkf import (MODE_CONSENSUS_ONLY, MODE_INDIRECT, MODE_PREDICT_ONLY, DkfParams, DkfState,
+from circumnav_jax.estimation import centralized_kf
+from circumnav_jax.experiment import metrics
+from circumnav_jax.estimation.network_estimation import relative_inputs, relative_step, target_step
+from circumnav_jax.estimation.event_triggered_dkf import (MODE_CONSENSUS_ONLY, MODE_INDIRECT, MODE_PREDICT_ONLY, DkfParams, DkfState,
                                    always_fuse_dkf, ci_dkf, event_triggered_dkf, local_kf)
-from ..montecarlo import compile_trials, default_chunk_size, run_trials
-from ..open_loop_simulation import (OpenLoopParams, default_open_loop_params, link_table, neighbour_table,
+from circumnav_jax.experiment.montecarlo import compile_trials, default_chunk_size, run_trials
+from circumnav_jax.sim.open_loop import (OpenLoopParams, default_open_loop_params, link_table, neighbour_table,
                                     simulate_open_loop)
-from ..relative_kf import modified_kf
-from ..scenario import Params, Scenario, default_params, validate
+from circumnav_jax.estimation.relative_kf import modified_kf
+from circumnav_jax.sim.scenario import Params, Scenario, default_params, validate
 
 __all__ = ["METHODS", "DIAGNOSTICS", "StudyConfig", "default_scenario", "variant_params", "dkf_params",
            "occlusion_centres", "trial", "run", "main_summary"]
@@ -372,7 +373,7 @@ def run(config: StudyConfig = StudyConfig(), out_dir: str | None = None, scenari
     if out_dir is not None:
         os.makedirs(out_dir, exist_ok=True)
         if figures:
-            from . import dkf_occlusion_report as rep
+            from circumnav_jax.studies import dkf_occlusion_report as rep
 
             summary["figures"] = rep.write_figures(out_dir, raw, results, scenario)
             rep.write_report(out_dir, summary, scenario)

@@ -1,7 +1,7 @@
 """Study ``real-uwb``: the four relative-localization filters on real UWB ranges (MILUV).
 
 Data: the MILUV sample ``cirObstacles_3_random_0`` (three quadrotors among obstacles, about
-75 s; :mod:`circumnav_jax.miluv`). For each drone pair (i, j), i < j, the filters estimate
+75 s; :mod:`circumnav_jax.datasets.miluv`). For each drone pair (i, j), i < j, the filters estimate
 the planar relative position p_ij = p_i - p_j (the paper's convention, eq:relative_displacement;
 "drone j seen from i" is -p_ij, the RMSE is the same) in the motion-capture (world) axes,
 with the relative height known. Truth: motion capture.
@@ -69,11 +69,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import metrics, miluv
-from ..relative_filters import make_filter
-from ..relative_kf import RelInputs
-from ..scenario import Params, Scenario, default_params, validate
-from .relative_localization import LABELS, METHODS, PAPER_RMSE, method_filter_params
+from circumnav_jax.experiment import metrics
+from circumnav_jax.datasets import miluv
+from circumnav_jax.estimation.filter_registry import make_filter
+from circumnav_jax.estimation.relative_kf import RelInputs
+from circumnav_jax.sim.scenario import Params, Scenario, default_params, validate
+from circumnav_jax.studies.relative_localization import LABELS, METHODS, PAPER_RMSE, method_filter_params
 
 __all__ = [
     "METHODS", "LABELS", "VARIANTS", "SIM_TABLE_I_FALLBACK", "RHO_MIN", "StudyConfig", "Variant", "PairArrays",
@@ -681,10 +682,10 @@ def run(config: StudyConfig = StudyConfig(), out_dir: str | None = None, params:
     if out_dir is not None:
         os.makedirs(out_dir, exist_ok=True)
         if figures:
-            from . import real_uwb_report as rep
+            from circumnav_jax.studies import real_uwb_report as rep
 
             summary["figures"] = rep.write_figures(out_dir, firsts["real"], names, arrays, grid_t, summary)
-        from . import real_uwb_report as rep
+        from circumnav_jax.studies import real_uwb_report as rep
 
         rep.write_report(out_dir, summary)
         summary["seconds_total"] = time.perf_counter() - t_start

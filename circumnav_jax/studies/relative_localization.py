@@ -27,11 +27,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import metrics
-from ..montecarlo import compile_trials, default_chunk_size, run_trials
-from ..relative_filters import make_filter, run_filter
-from ..scenario import Params, Scenario, default_params, validate
-from ..simulation import simulate_circle_pair
+from circumnav_jax.experiment import metrics
+from circumnav_jax.experiment.montecarlo import compile_trials, default_chunk_size, run_trials
+from circumnav_jax.estimation.filter_registry import make_filter, run_filter
+from circumnav_jax.sim.scenario import Params, Scenario, default_params, validate
+from circumnav_jax.sim.two_quadrotor import simulate_circle_pair
 
 __all__ = ["METHODS", "PAPER_RMSE", "StudyConfig", "trial", "run", "main_summary"]
 
@@ -233,7 +233,7 @@ def run(config: StudyConfig = StudyConfig(), out_dir: str | None = None, scenari
     if out_dir is not None:
         os.makedirs(out_dir, exist_ok=True)
         if figures:
-            from . import relative_localization_report as rep
+            from circumnav_jax.studies import relative_localization_report as rep
 
             example = {"truth": res["truth"]["p_t"][0], **{m: res[m]["p_hat_t"][0] for m in METHODS}}
             summary["figures"] = rep.write_figures(out_dir, res, example, scenario, anees_bounds, hyp)

@@ -2,7 +2,7 @@
 
 A grid over ``a`` (the modified KF's tanh(a k) rate) and ``vio_sigma`` (the simulated VIO
 displacement noise per axis and step) x M trials of the relative-localization study, run by
-:func:`circumnav_jax.sweep.run_sweep` into a resumable Zarr store. For the classical,
+:func:`circumnav_jax.experiment.sweep.run_sweep` into a resumable Zarr store. For the classical,
 modified and bias-compensated KFs (and RLS) it writes heatmaps of the steady RMSE and of the
 steady radial bias with its 95 % CI half-width, line plots against ``vio_sigma`` with
 confidence bands, a Markdown table and a JSON summary. Only the modified KF depends on ``a``;
@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-from .. import metrics, sweep
+from circumnav_jax.experiment import metrics, sweep
 
 __all__ = ["run"]
 
@@ -60,7 +60,7 @@ def run(out_dir: str, a_values=None, vio_values=None, trials: int = 100, seed: i
 
 
 def _figures(out_dir, a, vio, methods, rmse, rmse_lo, rmse_hi, rad, rad_lo, rad_hi):
-    from .plotting import pyplot
+    from circumnav_jax.studies.plotting import pyplot
 
     plt = pyplot()
     files = []

@@ -3,9 +3,9 @@
 A grid over ``epsilon`` (the DKF's consensus gain, 0 < epsilon < 1; the paper gives no value,
 the dkf-occlusion study uses 0.5) and ``occlusion_fraction`` (the share of the circle, seen
 from the target, that the box hides; the study's box hides 0.229, about 6.9 s of each 30 s
-revolution; see :mod:`circumnav_jax.sweep` for the geometry) x M trials of the dkf-occlusion
+revolution; see :mod:`circumnav_jax.experiment.sweep` for the geometry) x M trials of the dkf-occlusion
 study's *walking* variant (the harder one: the target turns while hidden), run by
-:func:`circumnav_jax.sweep.run_sweep` into a resumable Zarr store. For every method it writes
+:func:`circumnav_jax.experiment.sweep.run_sweep` into a resumable Zarr store. For every method it writes
 heatmaps of the occluded RMSE, line plots against the occlusion fraction with 95 % CI bands
 (every method at epsilon = 0.5, and the paper's event-triggered DKF at every epsilon), a Markdown table and a JSON summary. Only the paper's DKFs use epsilon (the
 covariance-intersection variant replaces the epsilon-weighted consensus by CI; the local KF
@@ -21,8 +21,8 @@ import time
 
 import numpy as np
 
-from .. import sweep
-from .plotting import pyplot, save
+from circumnav_jax.experiment import sweep
+from circumnav_jax.studies.plotting import pyplot, save
 
 __all__ = ["run", "EPSILON", "FRACTION", "LABELS"]
 

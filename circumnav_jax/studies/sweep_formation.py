@@ -2,7 +2,7 @@
 
 Two grids x M trials of the circumnavigation study's main scenario (three quadrotors, the
 walking target past four trees, slot 1 failing at 60 s; target filter: event-triggered DKF +
-covariance intersection), each run by :func:`circumnav_jax.sweep.run_sweep` into its own
+covariance intersection), each run by :func:`circumnav_jax.experiment.sweep.run_sweep` into its own
 resumable Zarr store:
 
 * ``kp_kv``: the PD gains kp, kv of the formation controller's u1 (default 1.5, 1.5);
@@ -26,8 +26,8 @@ import time
 
 import numpy as np
 
-from .. import metrics, sweep
-from .plotting import pyplot, save
+from circumnav_jax.experiment import metrics, sweep
+from circumnav_jax.studies.plotting import pyplot, save
 
 __all__ = ["run", "GRIDS"]
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 
 def main(study_module: str, default_trials: int, argv: list[str]) -> int:
-    from circumnav_jax.cli import _setup
+    from circumnav_jax.cli.main import _setup
 
     _setup()  # float64, one JAX host device per core (the blocks' trials are split over them)
     import importlib

@@ -1,0 +1,374 @@
+"""Event-triggered distributed Kalman filter for the target (paper Sec. IV-B).
+
+Agent i estimates x_i0 = x_i - x_0 = [p_i - p_0, v_i - v_0] (eq:relative_dynamic_uav_target)
+with u_i0 = u_i. One step, written for one agent (vmap over agents and trials):
+
+1. prediction eq:predictDKF (every agent predicts, then the priors are exchanged);
+2. measurement eq:measrement_model_target: the direct stereo measurement q_i0
+   (eq:direct_measure) when i sees the target; otherwise the average of the indirect
+   measurements z^j = q_j0 + phat_ij (eq:indirect_measure) over the neighbours j that see
+   it, with covariance (1/|O|^2) sum_j (Sigma^j_j0,q + C P^+_ij C');
+3. update eq:updateDKF in information form, with the epsilon-weighted consensus on the
+   indirect priors xbar^j_i0 = xbar^j_j0 + xhat_ij (eq:indirect_estimate),
+   P^j_i0 = P^-_j0 + P^+_ij.
+
+``mode`` selects the paper's filter or a baseline with the same interface:
+  "event"  -- the paper: direct if visible, else indirect (the trigger), plus consensus;
+  "always" -- always-fuse: own direct (if visible) and every visible neighbour's indirect
+              measurement fused as independent measurements, plus consensus;
+  "local"  -- local KF: own direct measurement only, no neighbours, no consensus;
+  "ci"     -- the paper's trigger, fused consistently: the own direct measurement by a Kalman
+              update, an indirect measurement (whose relative-filter error is correlated in
+              time, so repeated Kalman updates would count it again every step) and the
+              neighbours' indirect priors by covariance intersection (fast-CI weights
+              proportional to 1 / tr P), which stays consistent whatever the unknown
+              correlations between the agents' estimates.
+When no usable measurement and no neighbour prior exist the step predicts only and says
+so in ``Info.mode`` (DESIGN pitfall 6). A NaN measurement counts as not visible; a
+neighbour whose message is missing (mask False or non-finite) is left out of every sum.
+
+The network step (all agents, message exchange) is
+:func:`circumnav_jax.estimation.network_estimation.target_step`; the centralized oracle is in
+:mod:`circumnav_jax.estimation.centralized_kf`; the ``dkf-occlusion`` study measures all of them.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import jax.numpy as jnp
+
+from circumnav_jax.numerics import adjoint, smallmat as sm
+
+__all__ = ["DkfParams", "DkfState", "DkfNeighbours", "DkfInputs", "DkfInfo", "TargetFilter",
+           "MODE_DIRECT", "MODE_INDIRECT", "MODE_CONSENSUS_ONLY", "MODE_PREDICT_ONLY",
+           "predict", "FlatDkfOps", "FlatNeighbours", "FlatDkfInfo", "flatten_state", "unflatten_state",
+           "flatten_inputs", "flatten_neighbours", "event_triggered_dkf", "always_fuse_dkf", "ci_dkf", "local_kf"]
+
+MODE_DIRECT = 0
+"""The agent's own stereo measurement was used."""
+MODE_INDIRECT = 1
+"""Not visible to i: the average of visible neighbours' indirect measurements was used."""
+MODE_CONSENSUS_ONLY = 2
+"""No measurement anywhere; only the consensus on neighbours' priors moved the estimate."""
+MODE_PREDICT_ONLY = 3
+"""Nothing to fuse (no measurement, no neighbour message): prediction only."""
+
+
+class DkfParams(NamedTuple):
+    """q: diagonal of Q_i0 (4,); epsilon: consensus gain in (0, 1)."""
+
+    q: jnp.ndarray
+    epsilon: jnp.ndarray
+
+
+class DkfState(NamedTuple):
+    """x: posterior xhat^i_i0 (4,); P: P^+_i0 (4, 4)."""
+
+    x: jnp.ndarray
+    P: jnp.ndarray
+
+
+class DkfNeighbours(NamedTuple):
+    """What agent i has about each other agent j (leading axis: neighbours, padded).
+
+    mask: j is a neighbour whose message arrived this step.
+    q: q_j0 (2,) as measured by j, NaN when j does not see the target.
+    R_q: Sigma^j_j0,q (2, 2).
+    x_prior, P_prior: j's prior xbar^j_j0 (4,) and P^-_j0 (4, 4) of this step.
+    x_rel, P_rel: i's relative-filter estimate xhat_ij (4,) and P^+_ij (4, 4).
+    """
+
+    mask: jnp.ndarray
+    q: jnp.ndarray
+    R_q: jnp.ndarray
+    x_prior: jnp.ndarray
+    P_prior: jnp.ndarray
+    x_rel: jnp.ndarray
+    P_rel: jnp.ndarray
+
+
+class DkfInputs(NamedTuple):
+    """q: own q_i0 (2,) (NaN when not visible); R_q: Sigma^i_i0,q (2, 2); u_prev: u_i,k-1 (2,)."""
+
+    q: jnp.ndarray
+    R_q: jnp.ndarray
+    u_prev: jnp.ndarray
+
+
+class DkfInfo(NamedTuple):
+    """mode: MODE_*; n_indirect: visible neighbours used; innovation z - C xbar (2,), S (2, 2), nis."""
+
+    mode: jnp.ndarray
+    n_indirect: jnp.ndarray
+    innovation: jnp.ndarray
+    S: jnp.ndarray
+    nis: jnp.ndarray
+
+
+class TargetFilter(NamedTuple):
+    """init(x0, P0) -> DkfState; predict(state, u_prev, params) -> prior DkfState;
+    update(prior, inputs, neighbours, params) -> (DkfState, DkfInfo);
+    step = update(predict(...)) for callers that already hold the neighbours' priors."""
+
+    init: Callable
+    predict: Callable
+    update: Callable
+    step: Callable
+    name: str
+    flat: "FlatDkfOps | None" = None
+
+
+class FlatNeighbours(NamedTuple):
+    """:class:`DkfNeighbours` as flat leaves whose first axis is the neighbour axis: mask;
+    q (2 leaves); R_q, the upper triangle (3); x_prior (4); P_prior, upper triangle (10);
+    x_rel (4); P_rel (10)."""
+
+    mask: jnp.ndarray
+    q: tuple
+    R_q: tuple
+    x_prior: tuple
+    P_prior: tuple
+    x_rel: tuple
+    P_rel: tuple
+
+
+class FlatDkfOps(NamedTuple):
+    """Structure-of-arrays form of a target filter (the implementation; the array API of
+    :class:`TargetFilter` wraps it). A state is 14 leaves (x_0..x_3, the upper triangle of
+    P row by row) of any shape S; the own inputs are (q_0, q_1, R_00, R_01, R_11) of shape S;
+    neighbour leaves have shape (M,) + S (sums over neighbours are over axis 0). Elementwise arithmetic broadcasts over S, so a
+    batch of agents and trials is never stacked into (..., 4, 4) arrays inside a loop.
+
+    predict(flat, u_prev (2 leaves), params) -> flat prior;
+    update(prior, flat_inputs, FlatNeighbours, params) -> (flat, FlatDkfInfo)."""
+
+    predict: Callable
+    update: Callable
+
+
+class FlatDkfInfo(NamedTuple):
+    mode: jnp.ndarray
+    n_indirect: jnp.ndarray
+    innovation: tuple
+    S: tuple  # upper triangle (3)
+    nis: jnp.ndarray
+
+
+def flatten_state(state: DkfState) -> tuple:
+    return tuple(state.x[..., i] for i in range(4)) + sm.upper(sm.to_lists(state.P))
+
+
+def unflatten_state(flat) -> DkfState:
+    return DkfState(jnp.stack(flat[:4], axis=-1), sm.to_array(sm.sym_from_upper(flat[4:], 4), flat[0]))
+
+
+def flatten_inputs(inputs: DkfInputs) -> tuple:
+    return (inputs.q[..., 0], inputs.q[..., 1]) + sm.upper(sm.to_lists(inputs.R_q))
+
+
+def flatten_neighbours(nb: DkfNeighbours) -> FlatNeighbours:
+    """Flat leaves (M,) from one agent's neighbour arrays (M, 2), (M, 4, 4) etc."""
+    return FlatNeighbours(mask=nb.mask, q=(nb.q[..., 0], nb.q[..., 1]), R_q=sm.upper(sm.to_lists(nb.R_q)),
+                          x_prior=tuple(nb.x_prior[..., i] for i in range(4)),
+                          P_prior=sm.upper(sm.to_lists(nb.P_prior)),
+                          x_rel=tuple(nb.x_rel[..., i] for i in range(4)), P_rel=sm.upper(sm.to_lists(nb.P_rel)))
+
+
+def _flat_predict(flat, u_prev, params: DkfParams, dt: float):
+    """eq:predictDKF on flat leaves: xbar = A xhat + B u_i0, P^- = A P^+ A' + Q_i0 with
+    A = [[I, dt I], [0, I]] written out (upper triangle only); a non-finite u is replaced by 0."""
+    dtype = flat[0].dtype
+    q = jnp.asarray(params.q, dtype)
+    ok = jnp.isfinite(u_prev[0]) & jnp.isfinite(u_prev[1])
+    ux, uy = jnp.where(ok, u_prev[0], 0.0), jnp.where(ok, u_prev[1], 0.0)
+    x0, x1, x2, x3 = flat[:4]
+    P = sm.sym_from_upper(flat[4:], 4)
+    x = (x0 + dt * x2, x1 + dt * x3, x2 + dt * ux, x3 + dt * uy)
+    # A P A': rows of A P are P[i] + dt P[i+2] for i < 2, P[i] for i >= 2
+    AP = [[P[i][j] + dt * P[i + 2][j] for j in range(4)] if i < 2 else P[i] for i in range(4)]
+    APA = [[AP[i][j] + dt * AP[i][j + 2] if j < 2 else AP[i][j] for j in range(4)] for i in range(4)]
+    for i in range(4):
+        APA[i][i] = APA[i][i] + q[i]
+    return x + sm.upper(APA)
+
+
+def _sanitize_flat(nb: FlatNeighbours):
+    ok = nb.mask
+    for leaf in nb.x_prior + nb.P_prior + nb.x_rel + nb.P_rel:
+        ok = ok & jnp.isfinite(leaf)
+    sees = ok & jnp.isfinite(nb.q[0]) & jnp.isfinite(nb.q[1])
+    return ok, sees
+
+
+def _make_flat_update(mode: str):
+    def update(prior, inputs, nb: FlatNeighbours, params: DkfParams):
+        dtype = prior[0].dtype
+        xp = list(prior[:4])
+        Pm = sm.sym_from_upper(prior[4:], 4)
+        q0, q1, r00, r01, r11 = inputs
+        own = jnp.isfinite(q0) & jnp.isfinite(q1)
+        qo = [jnp.where(own, q0, 0.0), jnp.where(own, q1, 0.0)]
+        if mode == "local":
+            ok = jnp.zeros(nb.mask.shape, bool)
+            sees = ok
+        else:
+            ok, sees = _sanitize_flat(nb)
+        w_ok = ok.astype(dtype)
+        w_sees = sees.astype(dtype)
+        n_sees = jnp.sum(w_sees, 0)
+        # indirect measurements z^j = q_j0 + phat_ij, covariance Sigma^j_j0,q + C P^+_ij C'
+        z_j = [jnp.where(sees, nb.q[a] + nb.x_rel[a], 0.0) for a in range(2)]
+        Rj_up = [jnp.where(sees, nb.R_q[n] + nb.P_rel[m], e) for n, (m, e) in enumerate(((0, 1.0), (1, 0.0), (4, 1.0)))]
+        eye2 = [[1.0, 0.0], [0.0, 1.0]]
+        R_own = [[r00, r01], [r01, r11]]
+
+        def where2(c, A, B):
+            return [[jnp.where(c, A[i][j], B[i][j]) for j in range(2)] for i in range(2)]
+
+        if mode == "always":
+            Ri_own = sm.inv2(where2(own, R_own, eye2))
+            Ri_own = [[jnp.where(own, e, 0.0) for e in row] for row in Ri_own]
+            Rj = sm.sym_from_upper(Rj_up, 2)
+            Ri_j = [[e * w_sees for e in row] for row in sm.inv2(Rj)]
+            info_mat = [[Ri_own[i][j] + jnp.sum(Ri_j[i][j], 0) for j in range(2)] for i in range(2)]
+            info_vec = [Ri_own[i][0] * qo[0] + Ri_own[i][1] * qo[1]
+                        + jnp.sum(Ri_j[i][0] * z_j[0] + Ri_j[i][1] * z_j[1], 0) for i in range(2)]
+            has_meas = own | (n_sees > 0)
+            R = sm.inv2(where2(has_meas, info_mat, eye2))
+            z = [R[i][0] * info_vec[0] + R[i][1] * info_vec[1] for i in range(2)]
+            use_ind = ~own & (n_sees > 0)
+            n_ind = n_sees
+        else:
+            use_ind = (~own) & (n_sees > 0) if mode in ("event", "ci") else jnp.zeros(own.shape, bool)
+            denom = jnp.maximum(n_sees, 1.0)
+            z_ind = [jnp.sum(z_j[a] * w_sees, 0) / denom for a in range(2)]
+            R_ind = sm.sym_from_upper([jnp.sum(jnp.where(sees, e, 0.0), 0) / (denom * denom) for e in Rj_up], 2)
+            z = [jnp.where(own, qo[a], z_ind[a]) for a in range(2)]
+            R = where2(own, R_own, where2(use_ind, R_ind, eye2))
+            has_meas = own | use_ind
+            n_ind = jnp.where(use_ind, n_sees, 0.0)
+        mode_code = jnp.where(own, MODE_DIRECT, MODE_INDIRECT)
+        Rinv = sm.scale(has_meas.astype(dtype), sm.inv2(R))
+        # consensus on the indirect priors xbar^j_i0 = xbar^j_j0 + xhat_ij, P^j = P^-_j0 + P^+_ij
+        eye4_up = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0, 0.0, 1.0)
+        # reverse mode: cotangent barriers (adjoint.py) at the indirect priors, whose
+        # cotangents every neighbour input reads, and in the CI fusion below (no-ops for the values)
+        one = adjoint.runtime_one(params.q)
+        Pj_up, xbar_j = adjoint.barrier(([jnp.where(ok, a + b, e) for a, b, e in zip(nb.P_prior, nb.P_rel, eye4_up)],
+                                         [jnp.where(ok, a + b, 0.0) for a, b in zip(nb.x_prior, nb.x_rel)]), one)
+        Pj = sm.sym_from_upper(Pj_up, 4)
+        Pj_inv = sm.scale(w_ok, sm.inv4_sym(Pj))
+        innov = [z[0] - xp[0], z[1] - xp[1]]
+        Pm_inv = sm.inv4_sym(Pm)
+
+        def info_update(I, W):  # I + C' W C: W added to the position block
+            out = [list(r) for r in I]
+            for i in range(2):
+                for j in range(2):
+                    out[i][j] = I[i][j] + W[i][j]
+            return out
+
+        def mv(A, v):
+            return [sum(A[i][j] * v[j] for j in range(len(v))) for i in range(len(A))]
+
+        if mode == "ci":
+            # measurement update (information form), then covariance intersection with the
+            # indirect priors: P^-1 = sum_k w_k P_k^-1, x = P sum_k w_k P_k^-1 x_k, w ~ 1 / tr P_k.
+            # The own (white) measurement is a Kalman update; the indirect one carries the
+            # relative filter's slowly varying error, which repeated Kalman updates would treat
+            # as white, so it is fused by covariance intersection with the prior too (fast CI:
+            # weights ~ 1 / tr of the position blocks).
+            tr_p = Pm[0][0] + Pm[1][1]
+            w_m = jnp.where(use_ind & ~own, tr_p / (tr_p + R[0][0] + R[1][1]), 0.0)
+            Rw = sm.scale(jnp.where(own, 1.0, w_m), Rinv)
+            # barriers at the two information matrices and b: each of their cotangents is read
+            # by a dozen adjoint kernels, which otherwise all recompute it
+            Pu_inv = adjoint.barrier(info_update(sm.scale(1.0 - w_m, Pm_inv), Rw), one)
+            Pu = sm.inv4_sym(Pu_inv)
+            g = mv(Rw, innov)
+            xu = [xp[i] + Pu[i][0] * g[0] + Pu[i][1] * g[1] for i in range(4)]
+            w_self = 1.0 / (Pu[0][0] + Pu[1][1] + Pu[2][2] + Pu[3][3])
+            w_j = w_ok / (Pj[0][0] + Pj[1][1] + Pj[2][2] + Pj[3][3])
+            tot = w_self + jnp.sum(w_j, 0)
+            w_self, w_j = w_self / tot, w_j / tot
+            P_inv = adjoint.barrier([[w_self * Pu_inv[i][j] + jnp.sum(w_j * Pj_inv[i][j], 0) for j in range(4)]
+                                     for i in range(4)], one)
+            P = sm.inv4_sym(P_inv)
+            a_self = mv(Pu_inv, xu)
+            a_j = mv(Pj_inv, xbar_j)
+            b = adjoint.barrier([w_self * a_self[i] + jnp.sum(w_j * a_j[i], 0) for i in range(4)], one)
+            x = mv(P, b)
+        else:
+            # eq:updateDKF
+            sum_Pj = [[jnp.sum(Pj_inv[i][j], 0) for j in range(4)] for i in range(4)]
+            P_inv = info_update(sm.add(Pm_inv, sum_Pj), Rinv)
+            P = sm.inv4_sym(P_inv)
+            diff = [jnp.where(ok, xbar_j[i] - xp[i], 0.0) for i in range(4)]
+            cons = [jnp.sum(e, 0) for e in mv(Pj_inv, diff)]
+            g = mv(Rinv, innov)
+            x = [xp[i] + P[i][0] * g[0] + P[i][1] * g[1] + params.epsilon * sum(P[i][j] * cons[j] for j in range(4))
+                 for i in range(4)]
+        S = sm.add([[Pm[0][0], Pm[0][1]], [Pm[0][1], Pm[1][1]]], R)
+        nis = jnp.where(has_meas, sm.quad_form(innov, sm.inv2(S)), 0.0)
+        any_nb = jnp.sum(w_ok, 0) > 0
+        mode_code = jnp.where(has_meas, mode_code, jnp.where(any_nb, MODE_CONSENSUS_ONLY, MODE_PREDICT_ONLY))
+        nothing = ~has_meas & ~any_nb
+        flat = tuple(jnp.where(nothing, a, b) for a, b in zip(prior, tuple(x) + sm.upper(P)))
+        info = FlatDkfInfo(mode=mode_code.astype(jnp.int32), n_indirect=n_ind.astype(jnp.int32),
+                           innovation=tuple(jnp.where(has_meas, e, 0.0) for e in innov), S=sm.upper(S), nis=nis)
+        return flat, info
+
+    return update
+
+
+def predict(state: DkfState, u_prev, params: DkfParams, dt: float) -> DkfState:
+    """eq:predictDKF: xbar = A xhat + B u_i0, P^- = A P^+ A' + Q_i0 (u_i0 = u_i); a
+    non-finite u is replaced by 0."""
+    return unflatten_state(_flat_predict(flatten_state(state), (u_prev[..., 0], u_prev[..., 1]), params, dt))
+
+
+def _make(mode: str, dt: float, name: str) -> TargetFilter:
+    flat_update = _make_flat_update(mode)
+
+    def flat_predict(flat, u_prev, params):
+        return _flat_predict(flat, u_prev, params, dt)
+
+    def init(x0, P0) -> DkfState:
+        return DkfState(jnp.asarray(x0), jnp.asarray(P0))
+
+    def pred(state, u_prev, params):
+        return predict(state, u_prev, params, dt)
+
+    def update(prior: DkfState, inputs: DkfInputs, nb: DkfNeighbours, params: DkfParams):
+        flat, fi = flat_update(flatten_state(prior), flatten_inputs(inputs), flatten_neighbours(nb), params)
+        info = DkfInfo(mode=fi.mode, n_indirect=fi.n_indirect, innovation=jnp.stack(fi.innovation, -1),
+                       S=sm.to_array(sm.sym_from_upper(fi.S, 2), fi.nis), nis=fi.nis)
+        return unflatten_state(flat), info
+
+    def step(state, inputs: DkfInputs, nb: DkfNeighbours, params: DkfParams):
+        return update(pred(state, inputs.u_prev, params), inputs, nb, params)
+
+    return TargetFilter(init, pred, update, step, name, FlatDkfOps(flat_predict, flat_update))
+
+
+def event_triggered_dkf(dt: float = 0.1) -> TargetFilter:
+    """The paper's event-triggered DKF (eq:direct_measure ... eq:updateDKF), implemented literally."""
+    return _make("event", dt, "event_dkf")
+
+
+def always_fuse_dkf(dt: float = 0.1) -> TargetFilter:
+    """Baseline: neighbours' indirect measurements fused at every step (no trigger), plus consensus."""
+    return _make("always", dt, "always_fuse_dkf")
+
+
+def ci_dkf(dt: float = 0.1) -> TargetFilter:
+    """Variant: the paper's event trigger with covariance intersection for the indirect
+    measurement and the consensus (consistent under unknown correlations; measured in the
+    dkf-occlusion study)."""
+    return _make("ci", dt, "ci_dkf")
+
+
+def local_kf(dt: float = 0.1) -> TargetFilter:
+    """Baseline: each agent on its own stereo measurements only (prediction when occluded)."""
+    return _make("local", dt, "local_kf")

@@ -1,0 +1,96 @@
+"""The relative-localization filters by name, and running one over a measurement sequence.
+
+Names are the keys the studies, CLI and JSON use: ``rls``, ``kf``, ``modified_kf``,
+``bias_compensated_kf``.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import jax
+
+from circumnav_jax.estimation.relative_kf import RelativeFilter, bias_compensated_kf, classical_kf, modified_kf
+from circumnav_jax.estimation.rls import rls
+
+__all__ = ["FILTERS", "METHODS", "make_filter", "run_filter", "run_filter_batch"]
+
+FILTERS: dict[str, Callable[..., RelativeFilter]] = {
+    "rls": rls,
+    "kf": classical_kf,
+    "modified_kf": modified_kf,
+    "bias_compensated_kf": bias_compensated_kf,
+}
+METHODS = tuple(FILTERS)
+
+
+def make_filter(name: str, dt: float) -> RelativeFilter:
+    try:
+        return FILTERS[name](dt)
+    except KeyError:
+        raise ValueError(f"unknown relative filter {name!r}; choose from {list(FILTERS)}") from None
+
+
+def run_filter(filt: RelativeFilter, params, inputs, record: Callable | None = None, extra=None):
+    """Scan ``filt.step`` over inputs with a leading time axis (one trial, unbatched).
+
+    Args:
+      filt: an (init, step) pair.
+      params: RelFilterParams.
+      inputs: RelInputs with leading time axis T.
+      record: optional ``record(state, info, extra_k) -> pytree`` reduced per step, so that
+        only what is needed leaves the loop (default: the state and info).
+      extra: optional pytree with leading axis T passed to ``record`` (e.g. truth).
+    Returns:
+      (final_state, stacked records).
+    """
+    if record is None:
+        record = lambda s, i, e: (s, i)  # noqa: E731
+
+    def body(state, xs):
+        inp, ex = xs
+        state, info = filt.step(state, inp, params)
+        return state, record(state, info, ex)
+
+    return jax.lax.scan(body, filt.init(params), (inputs, extra))
+
+
+def run_filter_batch(filt: RelativeFilter, params, inputs, record: Callable | None = None, extra=None):
+    """Many trials at once with *time-major* inputs (leading axes T, B).
+
+    The same numbers as ``vmap(run_filter)`` over trials, computed faster on CPU: the scan
+    runs over time, each step reads contiguous rows of the inputs, and filters that have a
+    structure-of-arrays form (:class:`~circumnav_jax.estimation.relative_kf.FlatOps`) carry their state
+    as tuples of (B,) arrays, never stacked into (B, 4, 4) inside the loop. Use it for
+    precomputed input sequences (benchmarks, replays).
+
+    Args:
+      record: ``record(state, info, extra_t) -> pytree`` on the whole batch at one step
+        (state is a batched RelState; only what ``record`` uses is computed).
+    Returns:
+      (final batched state, stacked records with leading axis T).
+    """
+    if record is None:
+        record = lambda s, i, e: (s, i)  # noqa: E731
+    n = jax.tree_util.tree_leaves(inputs)[0].shape[1]
+    init = jax.vmap(lambda _: filt.init(params))(jax.numpy.arange(n))
+    if filt.flat is not None:
+        ops = filt.flat
+        flat_inputs = ops.flatten_inputs(inputs)
+
+        def body(flat, xs):
+            inp, ex = xs
+            flat, info = ops.step(flat, inp, params)
+            return flat, record(ops.unflatten_state(flat), info, ex)
+
+        flat, recs = jax.lax.scan(body, ops.flatten_state(init), (flat_inputs, extra))
+        return ops.unflatten_state(flat), recs
+
+    step = jax.vmap(filt.step, in_axes=(0, 0, None))
+
+    def body(state, xs):
+        inp, ex = xs
+        state, info = step(state, inp, params)
+        return state, record(state, info, ex)
+
+    return jax.lax.scan(body, init, (inputs, extra))

@@ -1,0 +1,371 @@
+"""Relative-localization Kalman filters between two quadrotors (paper Sec. IV-A).
+
+Three filters share one step with static switches:
+
+* :func:`classical_kf` -- eq:relative_measurement_uav with the *measured* delta_ij in H
+  (paper Sec. V-A, "approximating the true values with direct measurements").
+* :func:`modified_kf` -- the paper's filter, eq:relative_measurement_cov ...
+  eq:correctKFM: R[0, 0] is inflated by tanh(a k) * pbar' Sigma_delta pbar.
+* :func:`bias_compensated_kf` -- this project's filter, which removes the bias instead
+  of only inflating R (derivation in its docstring).
+
+State x_ij = [p_ij, v_ij] (relative position and velocity, planar, globally aligned
+axes). Each filter is an ``init`` / ``step`` pair of pure functions, written for one
+unbatched pair and vmapped by the caller; the covariance update is the Joseph form of
+eq:correctKFM, symmetrised. Matrices are written out as scalar expressions
+(:mod:`circumnav_jax.numerics.smallmat`) so the block structure of
+H = [[delta', 0], [0, dt I]] costs nothing and vmapped trials fuse.
+
+Non-finite inputs: a NaN/inf range (this step's or the previous one) or displacement
+skips the update (prediction only), a non-finite u_ij is replaced by 0 in the
+prediction; both are flagged in ``Info.status``. The state is never poisoned.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import jax.numpy as jnp
+
+from circumnav_jax.numerics import adjoint, smallmat as sm
+from circumnav_jax.sim.scenario import RelFilterParams
+
+__all__ = [
+    "RelInputs", "RelState", "RelInfo", "RelativeFilter",
+    "STATUS_OK", "STATUS_NO_PREVIOUS_RANGE", "STATUS_NONFINITE_INPUT",
+    "classical_kf", "modified_kf", "bias_compensated_kf",
+    "FlatOps", "flatten_state", "unflatten_state", "flatten_inputs",
+]
+
+STATUS_OK = 0
+"""The measurement update ran."""
+STATUS_NO_PREVIOUS_RANGE = 1
+"""No finite d_{k-1} yet (first step or after a lost range): prediction only."""
+STATUS_NONFINITE_INPUT = 2
+"""A non-finite range, displacement or u this step: prediction only (u -> 0 if it was u)."""
+
+
+class RelInputs(NamedTuple):
+    """What quadrotor i has at step k for neighbour j.
+
+    d: UWB range d_ij,k after Algorithm 1 (m).
+    delta: relative VIO displacement delta_ij,k = delta_i,k - delta_j,k (2,), eq:relative_displacement.
+    u_prev: relative control u_ij,k-1 = u_i,k-1 - u_j,k-1 (2,), exchanged over the network.
+    """
+
+    d: jnp.ndarray
+    delta: jnp.ndarray
+    u_prev: jnp.ndarray
+
+
+class RelState(NamedTuple):
+    """x: posterior [p_ij, v_ij] (4,); P: posterior covariance (4, 4);
+    d_prev: the previous range d_ij,k-1 (NaN before the first); k: steps taken."""
+
+    x: jnp.ndarray
+    P: jnp.ndarray
+    d_prev: jnp.ndarray
+    k: jnp.ndarray
+
+
+class RelInfo(NamedTuple):
+    """Per-step diagnostics (not carried).
+
+    innovation: z - H xbar (3,) for the KFs, (1,) for RLS.
+    S: innovation covariance H P^- H' + Sigma_k.
+    nis: innovation' S^-1 innovation (0 when no update ran).
+    updated: whether the measurement update ran.
+    status: one of the STATUS_* codes.
+    """
+
+    innovation: jnp.ndarray
+    S: jnp.ndarray
+    nis: jnp.ndarray
+    updated: jnp.ndarray
+    status: jnp.ndarray
+
+
+class RelativeFilter(NamedTuple):
+    """An (init, step) pair, in the style of optax's GradientTransformation.
+
+    init(params) -> RelState
+    step(state, inputs, params) -> (RelState, RelInfo)
+    flat: optional structure-of-arrays form of the same step (see :class:`FlatOps`),
+      used by :func:`~circumnav_jax.estimation.filter_registry.run_filter_batch`.
+    """
+
+    init: Callable
+    step: Callable
+    name: str
+    flat: "FlatOps | None" = None
+
+
+def _init(params: RelFilterParams) -> RelState:
+    """xhat_0 = 0 (paper Sec. V-A), P_0 = p0 I, no previous range."""
+    p0 = jnp.asarray(params.p0)
+    dtype = jnp.result_type(p0, jnp.asarray(params.q))
+    return RelState(
+        x=jnp.zeros(4, dtype),
+        P=p0.astype(dtype) * jnp.eye(4, dtype=dtype),
+        d_prev=jnp.full((), jnp.nan, dtype),
+        k=jnp.zeros((), dtype),
+    )
+
+
+def predict(x, P, u, q, dt):
+    """eq:predictKFM on nested lists: xbar = A xhat + B u, P^- = A P^+ A' + Q.
+
+    A = [[I, dt I], [0, I]], B = [0; dt I] (eq:dynamic_uav).
+    """
+    xb = [x[0] + dt * x[2], x[1] + dt * x[3], x[2] + dt * u[0], x[3] + dt * u[1]]
+    A = [[1.0, sm.ZERO, dt, sm.ZERO],
+         [sm.ZERO, 1.0, sm.ZERO, dt],
+         [sm.ZERO, sm.ZERO, 1.0, sm.ZERO],
+         [sm.ZERO, sm.ZERO, sm.ZERO, 1.0]]
+    Pm = sm.symmetrize_upper(sm.mm(sm.mm(A, P), sm.T(A)))
+    Pm = [[Pm[i][j] + q[i] if i == j else Pm[i][j] for j in range(4)] for i in range(4)]
+    return xb, Pm
+
+
+def joseph_update(xb, Pm, z, H, R, cotangent_one=None):
+    """eq:correctKFM in Joseph form, symmetrised (upper triangle computed, mirrored).
+
+    K = P^- H' (H P^- H' + R)^-1, xhat = xbar + K (z - H xbar),
+    P^+ = (I - K H) P^- (I - K H)' + K R K'.
+    Returns (xhat, P^+, innovation, S, S^-1) as nested lists. ``cotangent_one``: a runtime
+    1 for :func:`adjoint.barrier` at S^-1, K and M (reverse mode only; the values do not change).
+    """
+    PHt = sm.mm(Pm, sm.T(H))
+    S = sm.add(sm.mm(H, PHt), R)
+    Si = adjoint.barrier(sm.inv3_sym(S), cotangent_one)
+    K = adjoint.barrier(sm.mm(PHt, Si), cotangent_one)
+    innov = [z[m] - sm.mm(H, sm.vec(xb))[m][0] for m in range(3)]
+    xs = [xb[i] + sm.mm(K, sm.vec(innov))[i][0] for i in range(4)]
+    # (I - K H) P^- (I - K H)' + K R K' = M - (M H') K' + K R K' with M = (I - K H) P^- = P^- - K (P^- H')',
+    # the same Joseph form factored to reuse P^- H' (exact for any gain K, not only the optimal one)
+    M = adjoint.barrier(sm.sub(Pm, sm.mm(K, sm.T(PHt))), cotangent_one)
+    MHt = sm.mm(M, sm.T(H))
+    KR = sm.mm(K, R)
+    Ps = [[None] * 4 for _ in range(4)]
+    for i in range(4):
+        for j in range(i, 4):
+            v = M[i][j] - sm.mm([MHt[i]], sm.vec(K[j]))[0][0] + sm.mm([KR[i]], sm.vec(K[j]))[0][0]
+            Ps[i][j] = Ps[j][i] = v
+    return xs, Ps, innov, S, Si
+
+
+def _errors_in_variables_correction(xs, Ps, delta, sig_d, r0):
+    """Bias-compensation step of :func:`bias_compensated_kf` (see its docstring).
+
+    P_bc = P_s + C W C',  W = (r0 I - Sigma P_pp)^-1 Sigma,  C = P_s[:, :2],
+    x_bc = x_s + P_bc[:, :2] Sigma (p_s - delta) / r0,
+    with Sigma damped by gamma = min(1, r0 / (2 lambda_max(Sigma P_pp))) so that
+    r0 I - Sigma P_pp stays well conditioned (gamma = 1 in all the paper's set-ups).
+    """
+    Ppp = [[Ps[0][0], Ps[0][1]], [Ps[1][0], Ps[1][1]]]
+    # lambda_max of Sigma P_pp (real, >= 0: a product of two PSD matrices)
+    SP = [[sig_d[0] * Ppp[0][0], sig_d[0] * Ppp[0][1]], [sig_d[1] * Ppp[1][0], sig_d[1] * Ppp[1][1]]]
+    tr = SP[0][0] + SP[1][1]
+    det = SP[0][0] * SP[1][1] - SP[0][1] * SP[1][0]
+    # double-where so neither sqrt'(0) (isotropic Sigma P_pp, Sigma = 0) nor r0 / 0 reaches a gradient
+    disc = tr * tr - 4.0 * det
+    pos = disc > 0
+    lam = 0.5 * (tr + jnp.where(pos, jnp.sqrt(jnp.where(pos, disc, 1.0)), 0.0))
+    damp = 2.0 * lam > r0
+    gamma = jnp.where(damp, r0 / (2.0 * jnp.where(damp, lam, 1.0)), 1.0)
+    s = [gamma * sig_d[0], gamma * sig_d[1]]
+    Aw = [[r0 - s[0] * Ppp[0][0], -s[0] * Ppp[0][1]], [-s[1] * Ppp[1][0], r0 - s[1] * Ppp[1][1]]]
+    Ai = sm.inv2(Aw)
+    W = [[Ai[0][0] * s[0], Ai[0][1] * s[1]], [Ai[1][0] * s[0], Ai[1][1] * s[1]]]
+    W = [[W[0][0], 0.5 * (W[0][1] + W[1][0])], [0.5 * (W[0][1] + W[1][0]), W[1][1]]]
+    C = [[Ps[i][0], Ps[i][1]] for i in range(4)]
+    CW = sm.mm(C, W)
+    Pbc = [[None] * 4 for _ in range(4)]
+    for i in range(4):
+        for j in range(i, 4):
+            Pbc[i][j] = Pbc[j][i] = Ps[i][j] + CW[i][0] * C[j][0] + CW[i][1] * C[j][1]
+    g = [s[0] * (xs[0] - delta[0]) / r0, s[1] * (xs[1] - delta[1]) / r0]
+    xbc = [xs[i] + Pbc[i][0] * g[0] + Pbc[i][1] * g[1] for i in range(4)]
+    return xbc, Pbc
+
+
+_UPPER = tuple((i, j) for i in range(4) for j in range(i, 4))
+
+
+def flatten_state(state: RelState) -> tuple:
+    """State as a flat tuple of scalars (or of (B,) arrays for a batch with leading axis B):
+    x_0..x_3, the 10 upper-triangle entries of P, d_prev, k."""
+    return (tuple(state.x[..., i] for i in range(4)) + tuple(state.P[..., i, j] for i, j in _UPPER)
+            + (state.d_prev, state.k))
+
+
+def unflatten_state(flat) -> RelState:
+    x = jnp.stack(flat[:4], axis=-1)
+    P = [[None] * 4 for _ in range(4)]
+    for n, (i, j) in enumerate(_UPPER):
+        P[i][j] = P[j][i] = flat[4 + n]
+    return RelState(x=x, P=sm.to_array(P, flat[0]), d_prev=flat[14], k=flat[15])
+
+
+def flatten_inputs(inputs: RelInputs) -> tuple:
+    """(d, delta_x, delta_y, u_x, u_y), each a scalar or an array of any leading shape."""
+    return (inputs.d, inputs.delta[..., 0], inputs.delta[..., 1], inputs.u_prev[..., 0], inputs.u_prev[..., 1])
+
+
+class FlatOps(NamedTuple):
+    """Structure-of-arrays form of a filter, for many trials at once without ``vmap``.
+
+    ``step(flat_state, flat_inputs, params)`` runs on tuples of scalars or of (B,) arrays
+    (elementwise arithmetic broadcasts over the batch), so the batch never gets stacked
+    into (B, 4, 4) arrays inside a loop; on CPU that is about 3x faster than vmapping
+    :attr:`RelativeFilter.step`. Numbers are the same arithmetic as ``step``.
+    """
+
+    flatten_state: Callable
+    step: Callable
+    unflatten_state: Callable
+    flatten_inputs: Callable
+
+
+def _make_flat_step(dt: float, inflate: bool, compensate: bool):
+    def flat_step(flat, inputs, params: RelFilterParams):
+        dtype = flat[0].dtype
+        q = jnp.asarray(params.q, dtype)
+        sig = jnp.asarray(params.sigma_star, dtype)
+        sig_d = jnp.asarray(params.sigma_delta, dtype)
+        d, dx, dy, ux, uy = (jnp.asarray(v, dtype) for v in inputs)
+        d_prev, k_prev = flat[14], flat[15]
+
+        finite_u = jnp.isfinite(ux) & jnp.isfinite(uy)
+        finite_now = jnp.isfinite(d) & jnp.isfinite(dx) & jnp.isfinite(dy) & finite_u
+        have_prev = jnp.isfinite(d_prev)
+        valid = finite_now & have_prev
+        # sanitise before any arithmetic so neither values nor gradients see NaN
+        u_s = [jnp.where(finite_u, ux, 0.0), jnp.where(finite_u, uy, 0.0)]
+        d_s = jnp.where(valid, d, 1.0)
+        dp_s = jnp.where(valid, d_prev, 1.0)
+        dl = [jnp.where(valid, dx, 0.0), jnp.where(valid, dy, 0.0)]
+
+        x = list(flat[:4])
+        P = [[None] * 4 for _ in range(4)]
+        for n, (i, j) in enumerate(_UPPER):
+            P[i][j] = P[j][i] = flat[4 + n]
+        # reverse mode: cotangent barriers (adjoint.py) at the prior, the measurement and
+        # inside the update; a no-op for the values, and folded away when q is a constant
+        one = adjoint.runtime_one(q)
+        xb, Pm = adjoint.barrier(predict(x, P, u_s, [q[i] for i in range(4)], dt), one)
+
+        k = k_prev + 1.0
+        dd = dl[0] * dl[0] + dl[1] * dl[1]
+        if compensate:
+            # p_k' delta* = (d_k^2 - d_{k-1}^2 + ||delta*||^2) / 2, E||delta||^2 = ||delta*||^2 + tr
+            y = 0.5 * (d_s * d_s - dp_s * dp_s + dd - (sig_d[0] + sig_d[1]))
+        else:
+            y = 0.5 * (d_s * d_s - dp_s * dp_s - dd)  # the paper's y_ij,k
+        xi = [dl[0] + dt * dt * u_s[0], dl[1] + dt * dt * u_s[1]]
+        z = [y, xi[0], xi[1]]
+        H = [[dl[0], dl[1], sm.ZERO, sm.ZERO],
+             [sm.ZERO, sm.ZERO, dt, sm.ZERO],
+             [sm.ZERO, sm.ZERO, sm.ZERO, dt]]
+        r0 = sig[0]
+        if inflate:  # eq:relative_measurement_covariance
+            r0 = r0 + jnp.tanh(params.a * k) * (sig_d[0] * xb[0] * xb[0] + sig_d[1] * xb[1] * xb[1])
+        if compensate:
+            m0, m1 = xb[0] - dl[0], xb[1] - dl[1]
+            r0 = r0 + (sig_d[0] * (m0 * m0 + Pm[0][0]) + sig_d[1] * (m1 * m1 + Pm[1][1])
+                       + 0.5 * (sig_d[0] * sig_d[0] + sig_d[1] * sig_d[1]))
+        R = [[r0, sm.ZERO, sm.ZERO], [sm.ZERO, sig[1], sm.ZERO], [sm.ZERO, sm.ZERO, sig[2]]]
+        z, H, R = adjoint.barrier((z, H, R), one)
+        xs, Ps, innov, S, Si = joseph_update(xb, Pm, z, H, R, one)
+        if compensate:
+            xs, Ps = _errors_in_variables_correction(xs, Ps, dl, [sig_d[0], sig_d[1]], r0)
+        nis = sm.quad_form(innov, Si)
+
+        x_new = tuple(jnp.where(valid, a, b) for a, b in zip(xs, xb))
+        P_new = tuple(jnp.where(valid, Ps[i][j], Pm[i][j]) for i, j in _UPPER)
+        status = jnp.where(
+            ~finite_now, STATUS_NONFINITE_INPUT, jnp.where(have_prev, STATUS_OK, STATUS_NO_PREVIOUS_RANGE)
+        ).astype(jnp.int32)
+        info = RelInfo(
+            innovation=jnp.where(valid[..., None], jnp.stack(innov, axis=-1), 0.0),
+            S=sm.to_array(S, d_s),
+            nis=jnp.where(valid, nis, 0.0),
+            updated=valid,
+            status=status,
+        )
+        return x_new + P_new + (d, k), info
+
+    return flat_step
+
+
+def _make_filter(dt: float, inflate: bool, compensate: bool, name: str) -> "RelativeFilter":
+    flat_step = _make_flat_step(dt, inflate, compensate)
+
+    def step(state: RelState, inputs: RelInputs, params: RelFilterParams):
+        flat, info = flat_step(flatten_state(state), flatten_inputs(inputs), params)
+        return unflatten_state(flat), info
+
+    return RelativeFilter(_init, step, name, FlatOps(flatten_state, flat_step, unflatten_state, flatten_inputs))
+
+
+def classical_kf(dt: float = 0.1) -> RelativeFilter:
+    """Classical KF: eq:predictKFM / eq:correctKFM with Sigma_k = Sigma*_ij.
+
+    The measurement model eq:relative_measurement_uav is used with the measured
+    delta_ij,k in place of delta*_ij,k (paper Sec. V-A), y_ij,k = (d_k^2 - d_{k-1}^2 -
+    ||delta_ij,k||^2) / 2 and xi_ij,k = delta_ij,k + dt^2 u_ij,k-1.
+
+    Args:
+      dt: filter period (static).
+    """
+    return _make_filter(dt, inflate=False, compensate=False, name="kf")
+
+
+def modified_kf(dt: float = 0.1) -> RelativeFilter:
+    """The paper's modified KF (eq:relative_measurement_cov ... eq:correctKFM).
+
+    Same as :func:`classical_kf` but Sigma_ij,k = tanh(a k) diag(pbar' Sigma_delta pbar,
+    0, 0) + Sigma*_ij (eq:relative_measurement_covariance), with pbar the prior position.
+    With a -> 0 or Sigma_delta = 0 it is exactly the classical KF (DESIGN pitfall 3).
+    """
+    return _make_filter(dt, inflate=True, compensate=False, name="modified_kf")
+
+
+def bias_compensated_kf(dt: float = 0.1) -> RelativeFilter:
+    r"""Bias-compensated KF (this project's derivation; DESIGN pitfall 4).
+
+    Derivation. Write delta = delta* + mu, mu ~ N(0, Sigma) (Sigma = Sigma_delta), and
+    p = p_ij,k. Exact geometry gives d_k^2 - d_{k-1}^2 = 2 p' delta* - ||delta*||^2, so
+
+    1. the paper's y = (d_k^2 - d_{k-1}^2 - ||delta||^2)/2 equals p_{k-1}' delta* (not
+       p_k' delta*) plus -delta*'mu - (||mu||^2)/2: a one-step lag of the position and
+       a mean offset -tr(Sigma)/2. We use instead the unbiased pseudo-measurement
+       ytilde = (d_k^2 - d_{k-1}^2 + ||delta||^2 - tr Sigma)/2, for which
+       ytilde - delta' p = -(p - delta*)' mu + (||mu||^2 - tr Sigma)/2 + (range noise)
+       has zero mean;
+    2. its variance (with p - delta* replaced by the prior pbar - delta, and the prior
+       uncertainty of pbar included) is
+       r = Sigma*_0 + (pbar - delta)' Sigma (pbar - delta) + tr(Sigma P^-_pp) + tr(Sigma^2)/2,
+       which replaces the paper's tanh(a k) heuristic inflation (no tuning rate);
+    3. errors in variables: the regressor delta in H is correlated with that noise,
+       E[delta (ytilde - delta' p)] = -Sigma (p - delta*), which is what shrinks the
+       classical estimate toward zero ("inside the ground-truth circle", Fig. 5). The
+       corrected score (Deming / corrected least squares)
+       J(p) = [(ytilde - delta' p)^2 - (p - delta)' Sigma (p - delta)] / r
+       has a zero-mean gradient at the truth. Minimising
+       (x - xbar)' (P^-)^-1 (x - xbar) + J(p) + (xi rows as usual) gives the normal
+       equations (Lambda - E' Sigma E / r) x = Lambda x_s - E' Sigma delta / r, where
+       x_s, P_s = Lambda^-1 are the ordinary Joseph-form update with R = diag(r,
+       Sigma*_1, Sigma*_2) and E = [I_2, 0] selects p. By Woodbury,
+       P_bc = P_s + C W C',  C = P_s E',  W = (r Sigma^-1 - P_s,pp)^-1 = (r I - Sigma P_s,pp)^-1 Sigma,
+       x_bc = x_s + P_bc E' Sigma (p_s - delta) / r.
+       The correction removes the expected shrinkage each step; over many steps the
+       accumulated information sum(delta delta' - Sigma)/r is unbiased for
+       sum(delta* delta*')/r. If r I - Sigma P_pp approached singular (large P with large
+       Sigma), Sigma is damped by gamma = min(1, r / (2 lambda_max(Sigma P_pp))).
+
+    The y-row noise is also correlated with the xi rows (both contain mu); that
+    cross-covariance is neglected, as in the paper. Whether this filter beats the
+    modified KF is measured by the relative-localization study, not assumed.
+    """
+    return _make_filter(dt, inflate=False, compensate=True, name="bias_compensated_kf")

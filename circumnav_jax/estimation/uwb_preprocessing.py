@@ -1,0 +1,82 @@
+"""Algorithm 1 of the paper: UWB range preprocessing (3-sigma gate, EWM, downsample).
+
+For each raw sample d^uwb_n (200 Hz by default):
+  if |d^uwb_n - d_{n-1}| <= 3 sigma*_uwb:  d_n = beta d_{n-1} + (1 - beta) d^uwb_n   (Line 4)
+  else:                                    d_n = d_{n-1}                            (Line 5)
+and at the end of each filter period the kept value is the range d_ij,k (eq:uwb_distance).
+
+Two additions the paper does not have, both flagged in the info:
+* reset: after ``reset_after`` consecutive rejections the gate re-opens on the raw sample
+  (DESIGN pitfall 8: after a long NLOS spell the held value can be far from the true range
+  and every later sample would be rejected forever);
+* a non-finite raw sample (lost packet) is skipped: the kept value is held and the
+  rejection count is unchanged. Before the first finite sample the output is NaN, which
+  the relative filters treat as "no range" (prediction only).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from circumnav_jax.sim.scenario import UwbParams
+
+__all__ = ["UwbState", "UwbInfo", "init", "sample_step", "filter_period"]
+
+
+class UwbState(NamedTuple):
+    """d: last kept (smoothed) range, NaN before the first sample; n_rejected: consecutive rejections."""
+
+    d: jnp.ndarray
+    n_rejected: jnp.ndarray
+
+
+class UwbInfo(NamedTuple):
+    """Counts over the samples of one call: accepted (EWM ran), rejected (held), resets, missing (non-finite)."""
+
+    accepted: jnp.ndarray
+    rejected: jnp.ndarray
+    resets: jnp.ndarray
+    missing: jnp.ndarray
+
+
+def init(dtype=jnp.float64) -> UwbState:
+    return UwbState(d=jnp.full((), jnp.nan, dtype), n_rejected=jnp.zeros((), jnp.int32))
+
+
+def sample_step(state: UwbState, d_raw, params: UwbParams, reset_after: int):
+    """One raw sample through Lines 3-5 of Algorithm 1 (plus reset and missing handling)."""
+    d_raw = jnp.asarray(d_raw, state.d.dtype)
+    finite = jnp.isfinite(d_raw)
+    first = ~jnp.isfinite(state.d)
+    raw_s = jnp.where(finite, d_raw, 0.0)
+    prev_s = jnp.where(first, raw_s, state.d)
+    gate = jnp.abs(raw_s - prev_s) <= 3.0 * params.sigma_star
+    ewm = params.beta * prev_s + (1.0 - params.beta) * raw_s
+    accept = finite & (gate | first)
+    reject = finite & ~accept
+    n_rej = jnp.where(reject, state.n_rejected + 1, jnp.where(accept, 0, state.n_rejected))
+    reset = reject & (n_rej >= reset_after)
+    d_new = jnp.where(accept, jnp.where(first, raw_s, ewm), state.d)
+    d_new = jnp.where(reset, raw_s, d_new)
+    n_rej = jnp.where(reset, 0, n_rej).astype(jnp.int32)
+    info = UwbInfo(accept.astype(jnp.int32), reject.astype(jnp.int32), reset.astype(jnp.int32),
+                   (~finite).astype(jnp.int32))
+    return UwbState(d_new, n_rej), info
+
+
+def filter_period(state: UwbState, d_raw, params: UwbParams, reset_after: int):
+    """All raw samples of one filter period (the last axis of ``d_raw``), then downsample.
+
+    Returns (state, d_k, info) where d_k is the kept value after the period's last sample
+    (Line 6-7: n dt_uwb = k dt) and info sums the per-sample counts.
+    """
+
+    def body(s, r):
+        return sample_step(s, r, params, reset_after)
+
+    state, infos = jax.lax.scan(body, state, d_raw, unroll=True)
+    info = jax.tree_util.tree_map(lambda v: jnp.sum(v, axis=0), infos)
+    return state, state.d, info

@@ -1,0 +1,288 @@
+"""``circumnav sitl``: the software-in-the-loop run of the onboard runtime with test vehicles.
+
+What runs, each in its own process, on loopback UDP:
+
+* the world (:mod:`circumnav_jax.sitl.world`): N PX4-like test vehicles
+  (:mod:`circumnav_jax.sitl.test_vehicle`; a test fixture, not PX4), the walking target of
+  the circumnavigation study past its occluders, the UWB ranges and stereo detections from
+  the simulator's sensor models, sent to each agent over the sensor feed
+  (:mod:`circumnav_onboard.feed`), the failure, and the truth log;
+* N onboard runtimes (:mod:`circumnav_onboard.runtime`), each flying the artifacts exported
+  here (``circumnav export``) over MAVLink to its vehicle, and talking to the others over
+  the neighbour link (HMAC-SHA256 on, a fresh random key per run).
+
+Sequence: export -> start the runtimes (they load, check, compile and warm up the
+artifacts, then print READY) -> pick t0 a few seconds ahead -> start the world -> send
+``START t0`` -> the runtimes stream setpoints, switch their vehicles to OFFBOARD and arm
+before t0 -> the formation runs from t0 for ``duration_s`` -> at ``fail_at_s`` the world
+fails one vehicle (it stops, no ranges, no detections) and that agent's runtime is killed
+(SIGKILL, a crash) -> at t0 + duration the others get SIGTERM (Hold, a clean stop) and
+write their statistics, and the world ends.
+
+Reported (and written to ``OUT/sitl.json``, ``OUT/sitl.png``, ``OUT/report.md``): the
+circumnavigation study's metrics on the truth log (radius error RMS after ``settle_s``,
+spacing error, re-formation time after the failure), the runtimes' step latency and loop
+wake-up jitter (p50/p99/max of each agent; the headline is the worst agent's p99), overruns,
+and every failsafe event with its reason.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+
+__all__ = ["run_sitl", "free_udp_ports"]
+
+
+def free_udp_ports(n: int) -> list[int]:
+    """n distinct free loopback UDP ports (bound and released; a later bind may race, rarely)."""
+    socks, ports = [], []
+    try:
+        for _ in range(n):
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            s.bind(("127.0.0.1", 0))
+            socks.append(s)
+            ports.append(s.getsockname()[1])
+    finally:
+        for s in socks:
+            s.close()
+    return ports
+
+
+def _onboard_env() -> dict:
+    """The environment for the runtime processes: circumnav_onboard importable (installed, or
+    this checkout's onboard/ directory), one XLA host device, no GPU preallocation."""
+    env = dict(os.environ)
+    try:
+        import circumnav_onboard  # noqa: F401
+        path = os.path.dirname(os.path.dirname(os.path.abspath(circumnav_onboard.__file__)))
+    except ImportError:
+        path = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))), "onboard")
+    env["PYTHONPATH"] = path + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=1"
+    env["JAX_PLATFORMS"] = "cpu"
+    env.pop("CUDA_VISIBLE_DEVICES", None)
+    return env
+
+
+def _readline(proc, timeout):
+    out = {}
+
+    def rd():
+        out["line"] = proc.stdout.readline()
+
+    th = threading.Thread(target=rd, daemon=True)
+    th.start()
+    th.join(timeout)
+    return out.get("line")
+
+
+def run_sitl(n_agents: int = 3, duration_s: float = 60.0, *, fail_slot: int | None = 2, fail_at_s: float | None = None,
+             seed: int = 0, out_dir: str = "sitl_out", tuned_path: str | None = None, settle_s: float = 15.0,
+             progress: bool = False, startup_timeout_s: float = 300.0, test_faults: dict | None = None,
+             freeze: dict | None = None, failsafe: dict | None = None, forge_at_s: float | None = None) -> dict:
+    """Run the SITL (module docstring) and return its report; x64 must be enabled (for the export).
+
+    Test hooks: ``test_faults`` {agent: runtime test_faults (see circumnav_onboard.runtime
+    FAULT_HOOKS)}; ``freeze`` {agent: [t_from, t_to]}: that runtime process is stopped
+    (SIGSTOP) and resumed (SIGCONT), a frozen neighbour; ``failsafe``: runtime failsafe
+    settings for every agent; ``forge_at_s``: at that time an unsigned packet and one signed
+    with a wrong key, both claiming to be agent 1, are sent to agent 0's link port."""
+    from circumnav_jax.sitl import world as sitl_world
+    from circumnav_jax.agent.export import export_agent
+
+    if n_agents < 2:
+        raise ValueError(f"--agents must be at least 2 (got {n_agents})")
+    if duration_s <= 0:
+        raise ValueError(f"--duration must be positive (got {duration_s})")
+    if fail_slot is not None and not 0 <= fail_slot < n_agents:
+        raise ValueError(f"--fail-slot {fail_slot} is not an agent of 0..{n_agents - 1}")
+    fail_at_s = duration_s / 2 if fail_at_s is None else float(fail_at_s)
+    os.makedirs(out_dir, exist_ok=True)
+    t_start = time.time()
+    tuned = None
+    if tuned_path:
+        from circumnav_jax.experiment.tuning import load_tuned
+        tuned = load_tuned(tuned_path)
+    art_dir = os.path.join(out_dir, "artifacts")
+    manifest = export_agent(art_dir, n_agents, tuned=tuned, tuned_path=tuned_path)
+    ports = free_udp_ports(3 * n_agents)
+    mav, feed, lnk = ports[:n_agents], ports[n_agents:2 * n_agents], ports[2 * n_agents:]
+    key = secrets.token_hex(32)
+    from circumnav_jax.studies.circumnavigation import WAYPOINTS
+
+    p0, _ = sitl_world.initial_poses(n_agents, WAYPOINTS[0])  # the launch layout, surveyed
+    env = _onboard_env()
+    procs, cfg_paths = [], []
+    for i in range(n_agents):
+        cfg = {"agent_id": i, "artifacts": art_dir, "initial_positions": p0.tolist(),
+               "mavlink": f"udpin:127.0.0.1:{mav[i]}", "feed_bind": f"127.0.0.1:{feed[i]}",
+               "link": {"own_id": i, "bind": f"127.0.0.1:{lnk[i]}",
+                        "peers": [f"127.0.0.1:{lnk[j]}" for j in range(n_agents) if j != i],
+                        "hmac_key": key, "max_age_s": 0.3},
+               "duration_s": None, "log": os.path.join(out_dir, f"agent{i}.cnlog"),
+               "stats": os.path.join(out_dir, f"agent{i}.stats.json"), "test_faults": (test_faults or {}).get(i, {}),
+               "failsafe": failsafe or {}}
+        for f in (cfg["log"], cfg["stats"]):
+            if os.path.exists(f):
+                os.remove(f)
+        path = os.path.join(out_dir, f"agent{i}.json")
+        with open(path, "w") as fh:
+            json.dump(cfg, fh, indent=1)
+        cfg_paths.append(path)
+        procs.append(subprocess.Popen([sys.executable, "-m", "circumnav_onboard.runtime", path], env=env,
+                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                      stderr=open(os.path.join(out_dir, f"agent{i}.stderr"), "w"), text=True))
+    world = None
+    try:
+        deadline = time.time() + startup_timeout_s
+        for i, p in enumerate(procs):
+            line = _readline(p, max(1.0, deadline - time.time()))
+            if not line or line.strip() != "READY":
+                raise RuntimeError(f"runtime {i} did not become ready (got {line!r}); see {out_dir}/agent{i}.stderr")
+        t_ready = time.time()
+        t0 = time.time() + 8.0  # world start-up (~2 s) + 3 s preflight (stream, OFFBOARD, arm) + margin
+        wcfg = {"n_agents": n_agents, "t0": t0, "duration_s": duration_s, "fail_slot": fail_slot,
+                "fail_at_s": fail_at_s, "seed": seed, "mav_ports": mav, "feed_ports": feed, "out_dir": out_dir}
+        wpath = os.path.join(out_dir, "world_config.json")
+        with open(wpath, "w") as fh:
+            json.dump(wcfg, fh, indent=1)
+        world = subprocess.Popen([sys.executable, "-m", "circumnav_jax.sitl.world", wpath], env=env,
+                                 stdout=open(os.path.join(out_dir, "world.stdout"), "w"),
+                                 stderr=open(os.path.join(out_dir, "world.stderr"), "w"))
+        for p in procs:
+            p.stdin.write(f"START {t0!r}\n")
+            p.stdin.flush()
+        bar = None
+        if progress:
+            from tqdm import tqdm
+            bar = tqdm(total=int(duration_s), unit="s", desc="sitl")
+        killed = forged = False
+        frozen = {i: 0 for i in (freeze or {})}  # 0 running, 1 stopped, 2 resumed
+        while time.time() < t0 + duration_s:
+            t = time.time() - t0
+            for i, (a, b) in (freeze or {}).items():
+                if frozen[i] == 0 and t >= a:
+                    procs[i].send_signal(signal.SIGSTOP)
+                    frozen[i] = 1
+                elif frozen[i] == 1 and t >= b:
+                    procs[i].send_signal(signal.SIGCONT)
+                    frozen[i] = 2
+            if forge_at_s is not None and not forged and t >= forge_at_s:
+                _send_forged(manifest, lnk[0], t0 + t)
+                forged = True
+            if fail_slot is not None and not killed and t >= fail_at_s:
+                procs[fail_slot].send_signal(signal.SIGKILL)  # the failed quadrotor's computer dies
+                killed = True
+            if bar is not None:
+                bar.n = int(min(max(t, 0), duration_s))
+                bar.refresh()
+            if world.poll() is not None and world.returncode != 0:
+                raise RuntimeError(f"the world process failed; see {out_dir}/world.stderr")
+            time.sleep(0.05)
+        if bar is not None:
+            bar.close()
+        for i, p in enumerate(procs):
+            if p.poll() is None:
+                p.send_signal(signal.SIGCONT)
+                p.send_signal(signal.SIGTERM)
+        for p in procs:
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        world.wait(timeout=30)
+    finally:
+        for p in procs + ([world] if world else []):
+            if p.poll() is None:
+                p.kill()
+    with open(os.path.join(out_dir, "world.json")) as fh:
+        wres = json.load(fh)
+    truth = dict(np.load(os.path.join(out_dir, "truth.npz")))
+    metrics = sitl_world.sitl_metrics(truth, rho=float(manifest["params"]["cl.control.rho"]), settle_s=settle_s,
+                                      fail_at_s=fail_at_s if fail_slot is not None else None)
+    stats = {}
+    for i in range(n_agents):
+        path = os.path.join(out_dir, f"agent{i}.stats.json")
+        if os.path.exists(path):
+            with open(path) as fh:
+                stats[i] = json.load(fh)
+    survivors = [i for i in stats if i != fail_slot]
+    lat99 = [stats[i]["step_latency_ms"]["p99"] for i in survivors]
+    jit99 = [stats[i]["jitter_ms"]["p99"] for i in survivors]
+    events = sorted((e for i in stats for e in stats[i]["events"]), key=lambda e: e["t"])
+    for e in events:
+        e["t_rel"] = e["t"] - t0
+    report = {
+        "n_agents": n_agents, "duration_s": duration_s, "fail_slot": fail_slot, "fail_at_s": fail_at_s, "seed": seed,
+        "radius_rms": metrics["radius_rms"], "spacing_err_deg": metrics["spacing_err_deg"],
+        "spacing_tail_max_deg": metrics.get("spacing_tail_max_deg"), "reform_seconds": metrics.get("reform_seconds"),
+        "min_sep": metrics.get("min_sep"),
+        "step_latency_p99_ms": max(lat99) if lat99 else None, "jitter_p99_ms": max(jit99) if jit99 else None,
+        "overruns": {i: stats[i]["overruns"] for i in stats},
+        "failsafe_events": [{k: e[k] for k in ("t_rel", "agent", "event", "reason")} for e in events],
+        "handshake": {i: stats[i]["handshake"]["state"] for i in stats},
+        "agents": {i: {k: stats[i][k] for k in ("ticks", "overruns", "step_latency_ms", "jitter_ms", "counts",
+                                                  "link_dropped", "setpoints_sent", "stop_reason")} for i in stats},
+        "metrics": metrics, "world": {k: v for k, v in wres.items() if k != "metrics"},
+        "bounds": {"radius_rms_lt": 0.35, "spacing_after_reform_lt_deg": 10.0, "step_latency_p99_lt_ms": 2.0,
+                   "jitter_p99_lt_ms": 5.0},
+        "artifacts": {"dir": art_dir, "param_hash": manifest["param_hash"], "tuned": tuned_path},
+        "seconds": {"startup": t_ready - t_start, "total": time.time() - t_start},
+        "out_dir": out_dir,
+    }
+    try:
+        sitl_world.plot_sitl(truth, metrics, os.path.join(out_dir, "sitl.png"))
+    except Exception as e:  # noqa: BLE001 - the numbers matter more than the figure
+        report["plot_error"] = repr(e)
+    report = json.loads(json.dumps(report, default=float))  # the same keys as sitl.json (agent ids as strings)
+    with open(os.path.join(out_dir, "sitl.json"), "w") as fh:
+        json.dump(report, fh, indent=1)
+    _write_report(report, os.path.join(out_dir, "report.md"))
+    return report
+
+
+def _send_forged(manifest, port, now):
+    """Two packets a forger would send to agent 0: unsigned, and signed with the wrong key."""
+    from circumnav_onboard import link as L
+    from circumnav_onboard.runtime import link_schema
+
+    schema = link_schema(manifest)
+    fields = {n: np.zeros(s) for n, s in schema.fields}
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        for key in (None, secrets.token_bytes(32)):
+            s.sendto(L.encode(schema, 1, 10 ** 6, now, fields, key=key), ("127.0.0.1", port))
+
+
+def _fmt(v, f="{:.3f}"):
+    return "n/a" if v is None or (isinstance(v, float) and not np.isfinite(v)) else f.format(v)
+
+
+def _write_report(r: dict, path: str) -> None:
+    b = r["bounds"]
+    lines = [f"# SITL: {r['n_agents']} agents, {r['duration_s']:g} s"
+             + (f", agent {r['fail_slot']} fails at {r['fail_at_s']:g} s" if r["fail_slot"] is not None else ""),
+             "", "Test vehicles (a PX4-like fixture, not PX4), onboard runtimes in separate processes, the "
+             "simulator's sensor models over sockets. Truth-side metrics as in the circumnavigation study.", "",
+             "| metric | value | bound |", "|---|---|---|",
+             f"| radius error RMS (m) | {_fmt(r['radius_rms'])} | < {b['radius_rms_lt']} |",
+             f"| spacing error, steady mean (deg) | {_fmt(r['spacing_err_deg'], '{:.2f}')} | |",
+             f"| spacing error, last 10 s max (deg) | {_fmt(r['spacing_tail_max_deg'], '{:.2f}')} | "
+             f"< {b['spacing_after_reform_lt_deg']} |",
+             f"| re-formation after the failure (s) | {_fmt(r['reform_seconds'], '{:.1f}')} | |",
+             f"| step latency p99, worst agent (ms) | {_fmt(r['step_latency_p99_ms'])} | < {b['step_latency_p99_lt_ms']} |",
+             f"| wake-up jitter p99, worst agent (ms) | {_fmt(r['jitter_p99_ms'])} | < {b['jitter_p99_lt_ms']} |",
+             "", "![sitl](sitl.png)", "", "## Failsafe events", ""]
+    for e in r["failsafe_events"]:
+        lines.append(f"- t = {e['t_rel']:.2f} s, agent {e['agent']}: **{e['event']}**: {e['reason']}")
+    with open(path, "w") as fh:
+        fh.write("\n".join(lines) + "\n")

@@ -1,0 +1,512 @@
+"""A simulated test vehicle that speaks MAVLink 2 like a PX4 multicopter, for tests and demos.
+
+It is a test fixture and a demo, not an autopilot: it imitates only the behaviour the
+companion link (:mod:`circumnav_onboard.px4`) needs, with a point-mass model. Standard
+library + numpy + pymavlink only; never imports ``circumnav_jax``.
+
+Connection: like a SITL autopilot it sends (``udpout``) to the companion's port, and the
+companion (``Px4Link`` with ``udpin``) replies to the sender's address.
+
+What it sends (from system ``sysid``, component 1): HEARTBEAT at 1 Hz (MAV_TYPE_QUADROTOR,
+MAV_AUTOPILOT_PX4, base_mode MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | SAFETY_ARMED when armed,
+custom_mode = (main << 16) | (sub << 24)); LOCAL_POSITION_NED and ATTITUDE at
+``telemetry_hz`` each, or at the interval set by MAV_CMD_SET_MESSAGE_INTERVAL; a
+COMMAND_ACK for every COMMAND_LONG / COMMAND_INT addressed to it (target system = sysid,
+target component 1 or 0; others are ignored and counted).
+
+Modes and rules:
+
+- It starts landed (at rest, on the ground z_ned = position_ned[2]), disarmed, in "HOLD"
+  (AUTO/LOITER).
+- SET_POSITION_TARGET_LOCAL_NED (MAV_FRAME_LOCAL_NED, addressed to it or broadcast, at
+  least one of position/velocity/acceleration used, FORCE_SET clear) is stored and its
+  arrival time noted in any mode, but only acted on in OFFBOARD. Ignored fields (type_mask
+  bit set) and NaN fields are "not set".
+- Proof of life: setpoints are "streaming" when no gap between arrivals exceeded 0.5 s
+  (>= 2 Hz) for the last second, i.e. the current unbroken stream is >= 1 s old and the
+  last setpoint is <= 0.5 s old.
+- DO_SET_MODE (param1 with MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, param2 main, param3 sub):
+  OFFBOARD (main 6) ACCEPTED only while streaming, else DENIED; AUTO/LOITER (Hold) and
+  AUTO/LAND ACCEPTED any time; other custom modes DENIED (no manual control here);
+  without the custom flag UNSUPPORTED. MAV_CMD_NAV_LAND = AUTO/LAND.
+- OFFBOARD loss: in OFFBOARD, no setpoint for com_of_loss_t -> Hold at the current
+  position, with an entry in ``events``.
+- ARM (MAV_CMD_COMPONENT_ARM_DISARM param1 = 1) is ACCEPTED only in OFFBOARD or HOLD while
+  setpoints are streaming (the rule chosen here: an armed vehicle always has a live
+  offboard controller); otherwise TEMPORARILY_REJECTED (as PX4 answers failed arming
+  checks); while crashed, nothing. DISARM (param1 = 0) is ACCEPTED on the ground, or with
+  param2 = 21196 (force) anywhere; else TEMPORARILY_REJECTED. No automatic disarm on the
+  ground except after LAND.
+- LAND descends at 0.7 m/s holding the horizontal position where it began, and disarms
+  on touching the ground (an event); the mode stays LAND.
+- MAV_CMD_SET_MESSAGE_INTERVAL for LOCAL_POSITION_NED / ATTITUDE / HEARTBEAT: param2 > 0
+  the interval (us), 0 the default, -1 off; ACCEPTED; for other messages UNSUPPORTED.
+  Other commands: UNSUPPORTED.
+
+Physics (:meth:`TestVehicle.physics_step`): a double integrator p' = v, v' = a +
+disturbance. Per axis, in OFFBOARD, with the stored setpoint: a = a_ff (if set) + kv * (v_sp
+(if set, else 0) + kp * (p_sp - p) (if set) - v) when a velocity or a position is set
+(the PX4 cascade: position P loop -> velocity P loop -> acceleration), an axis with
+nothing set brakes (a = -kv v); HOLD holds the position where Hold began; the acceleration
+vector is clipped to a_max. Disarmed on the ground: no motion; the ground (z_ned >=
+ground) stops any descent. Yaw follows a yaw setpoint at rate wrap(yaw_sp - yaw) / 0.3 s,
+clipped to 3 rad/s.
+
+VIO drift: the reported LOCAL_POSITION_NED x, y = truth + a random walk whose increment
+per 0.1 s has standard deviation vio_sigma (numpy Generator(seed); advanced in
+physics_step, scaled by sqrt(dt / 0.1)). Velocity and yaw are reported true.
+
+``fail()`` simulates a crash: from then on the vehicle sends nothing, discards its input
+and stops moving.
+
+Demo: ``python -m circumnav_jax.sitl.test_vehicle --port 14540 [--sysid 1] [--duration S]``
+services and integrates at 200 Hz in real time, sending to 127.0.0.1:port.
+
+Time is injectable: ``service(now)`` takes the time (seconds), defaulting to ``clock()``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import signal
+import sys
+import time
+from collections import Counter
+from typing import Callable
+
+import numpy as np
+
+from circumnav_onboard.px4 import (ARM_FORCE_MAGIC, PX4_AUTO_SUB_LAND, PX4_AUTO_SUB_LOITER,
+                                   PX4_MAIN_MODE_AUTO, PX4_MAIN_MODE_OFFBOARD, drain_messages,
+                                   encode_custom_mode, mavlink, mavutil, wrap_pi)
+
+__all__ = ["TestVehicle", "main"]
+
+_MODES = {"HOLD": (PX4_MAIN_MODE_AUTO, PX4_AUTO_SUB_LOITER), "LAND": (PX4_MAIN_MODE_AUTO, PX4_AUTO_SUB_LAND),
+          "OFFBOARD": (PX4_MAIN_MODE_OFFBOARD, 0)}
+LAND_SPEED = 0.7  # m/s
+YAW_RATE_MAX = 3.0  # rad/s
+YAW_TAU = 0.3  # s
+STREAM_GAP_S = 0.5  # a gap longer than this breaks the proof-of-life stream
+STREAM_MIN_S = 1.0  # the stream must have lasted this long before OFFBOARD / ARM
+GRAVITY = 9.81
+
+_TM = mavlink  # short alias for the type_mask bits
+_POS_BITS = (_TM.POSITION_TARGET_TYPEMASK_X_IGNORE, _TM.POSITION_TARGET_TYPEMASK_Y_IGNORE,
+             _TM.POSITION_TARGET_TYPEMASK_Z_IGNORE)
+_VEL_BITS = (_TM.POSITION_TARGET_TYPEMASK_VX_IGNORE, _TM.POSITION_TARGET_TYPEMASK_VY_IGNORE,
+             _TM.POSITION_TARGET_TYPEMASK_VZ_IGNORE)
+_ACC_BITS = (_TM.POSITION_TARGET_TYPEMASK_AX_IGNORE, _TM.POSITION_TARGET_TYPEMASK_AY_IGNORE,
+             _TM.POSITION_TARGET_TYPEMASK_AZ_IGNORE)
+
+
+def _field(value: float, ignored: bool) -> float:
+    value = float(value)
+    return math.nan if ignored or not math.isfinite(value) else value
+
+
+class TestVehicle:
+    """A point-mass multicopter speaking MAVLink 2 (see the module docstring).
+
+    Args:
+      sysid: its system id (component 1).
+      remote: (host, port) of the companion to send to.
+      position_ned: where it stands (m, NED); position_ned[2] is the ground height.
+      yaw_ned: its initial heading (rad, NED).
+      vio_sigma: std of the reported position's random-walk drift per 0.1 s (m, x and y).
+      seed: seed of the drift's numpy Generator.
+      com_of_loss_t: OFFBOARD loss timeout (s) before falling back to Hold.
+      telemetry_hz: default rate of LOCAL_POSITION_NED and of ATTITUDE.
+      kv, kp: velocity and position loop gains (1/s); a_max: acceleration limit (m/s^2).
+      clock: the clock (s) used when ``now`` is not passed.
+    """
+
+    __test__ = False  # not a pytest test class, despite its name
+
+    def __init__(self, sysid: int = 1, remote: tuple[str, int] = ("127.0.0.1", 14540), *,
+                 position_ned=(0.0, 0.0, 0.0), yaw_ned: float = 0.0, vio_sigma: float = 0.0,
+                 seed: int = 0, com_of_loss_t: float = 1.0, telemetry_hz: float = 50.0,
+                 kv: float = 2.0, kp: float = 1.0, a_max: float = 5.0,
+                 clock: Callable[[], float] = time.monotonic):
+        self.sysid = int(sysid)
+        self.compid = 1
+        self.remote = (str(remote[0]), int(remote[1]))
+        self.clock = clock
+        self.conn = mavutil.mavlink_connection(f"udpout:{self.remote[0]}:{self.remote[1]}",
+                                               source_system=self.sysid, source_component=self.compid)
+        self.conn.mav = mavlink.MAVLink(self.conn, srcSystem=self.sysid, srcComponent=self.compid)
+        self.conn.mav.robust_parsing = True
+        self.conn.WIRE_PROTOCOL_VERSION = "2.0"
+        self.conn.first_byte = False
+
+        self.p = np.array(position_ned, dtype=np.float64).reshape(3)
+        self.ground_z = float(self.p[2])
+        self.v = np.zeros(3)
+        self.yaw = float(wrap_pi(yaw_ned))
+        self.yaw_rate = 0.0
+        self.a_cmd = np.zeros(3)  # last commanded acceleration (for the reported tilt)
+        self.vio_sigma = float(vio_sigma)
+        self.rng = np.random.default_rng(seed)
+        self.drift = np.zeros(2)
+        self.com_of_loss_t = float(com_of_loss_t)
+        self.kv, self.kp, self.a_max = float(kv), float(kp), float(a_max)
+        self.default_period = 1.0 / float(telemetry_hz)
+
+        self.mode = "HOLD"
+        self.armed = False
+        self.crashed = False
+        self.hold_pos = self.p.copy()
+        self.events: list[tuple[float, str]] = []
+        # the stored setpoint: NaN = not set
+        self.sp_pos = np.full(3, np.nan)
+        self.sp_vel = np.full(3, np.nan)
+        self.sp_acc = np.full(3, np.nan)
+        self.sp_yaw = math.nan
+        self.setpoints_received = 0
+        self.last_setpoint_type_mask: int | None = None
+        self._sp_last_t: float | None = None
+        self._sp_stream_start: float | None = None
+
+        self.acks_sent: list[tuple[float, int, int]] = []  # (t, command, result)
+        self.sent: Counter[str] = Counter()
+        self.ignored: Counter[str] = Counter()
+        t0 = float(self.clock())
+        self._t_boot = t0
+        self._t_last = t0
+        self._period = {"HEARTBEAT": 1.0, "LOCAL_POSITION_NED": self.default_period,
+                        "ATTITUDE": self.default_period}
+        self._next_due = {k: -math.inf for k in self._period}
+
+    # -- lifecycle -------------------------------------------------------------------------
+    def fileno(self) -> int:
+        port = getattr(self.conn, "port", None)
+        return port.fileno() if hasattr(port, "fileno") else int(self.conn.fd)
+
+    def close(self) -> None:
+        try:
+            self.conn.close()
+        except Exception:  # noqa: BLE001
+            pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def _now(self, now):
+        return float(self.clock() if now is None else now)
+
+    def _event(self, t, text):
+        self.events.append((float(t), text))
+
+    @property
+    def truth(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """(true position NED (3,), true velocity NED (3,), true yaw NED)."""
+        return self.p.copy(), self.v.copy(), float(self.yaw)
+
+    @property
+    def on_ground(self) -> bool:
+        return self.p[2] >= self.ground_z - 1e-6
+
+    @property
+    def custom_mode(self) -> int:
+        return encode_custom_mode(*_MODES[self.mode])
+
+    def fail(self, now: float | None = None) -> None:
+        """Simulated crash: send nothing, ignore input, stop moving, from now on."""
+        self.crashed = True
+        self.v[:] = 0.0
+        self._event(self._now(now), "crash (simulated failure): silent from now on")
+
+    def streaming(self, now: float | None = None) -> bool:
+        """Proof of life: an unbroken (gaps <= 0.5 s) setpoint stream for >= 1 s, still live."""
+        now = self._now(now)
+        return (self._sp_last_t is not None and now - self._sp_last_t <= STREAM_GAP_S
+                and now - self._sp_stream_start >= STREAM_MIN_S)
+
+    def _set_mode(self, mode: str, now: float, why: str = "") -> None:
+        if mode != self.mode:
+            self._event(now, f"mode {self.mode} -> {mode}" + (f" ({why})" if why else ""))
+        self.mode = mode
+        if mode in ("HOLD", "LAND"):
+            self.hold_pos = self.p.copy()
+
+    # -- service: receive, failsafes, send ---------------------------------------------------
+    def service(self, now: float | None = None, max_messages: int = 1000) -> None:
+        """Handle every received message, apply the failsafes, send what is due. Never raises."""
+        now = self._now(now)
+        self._t_last = now
+        for m in drain_messages(self.conn, max_messages, self.ignored):
+            if self.crashed:
+                continue
+            try:
+                self._handle(m, now)
+            except Exception:  # noqa: BLE001
+                self.ignored["malformed"] += 1
+        if self.crashed:
+            return
+        if (self.mode == "OFFBOARD" and self._sp_last_t is not None
+                and now - self._sp_last_t > self.com_of_loss_t):
+            self._set_mode("HOLD", now, f"offboard loss: no setpoint for {now - self._sp_last_t:.2f} s "
+                                        f"> COM_OF_LOSS_T {self.com_of_loss_t:g} s, failsafe Hold")
+        for name in ("HEARTBEAT", "LOCAL_POSITION_NED", "ATTITUDE"):
+            period = self._period[name]
+            if period is None or now < self._next_due[name]:
+                continue
+            nxt = self._next_due[name] + period
+            self._next_due[name] = nxt if nxt > now else now + period
+            try:
+                self._send_message(name, now)
+                self.sent[name] += 1
+            except Exception:  # noqa: BLE001
+                self.ignored["send_error"] += 1
+
+    def _boot_ms(self, now):
+        return int(max(0.0, now - self._t_boot) * 1000.0) & 0xFFFFFFFF
+
+    def _send_message(self, name, now):
+        mav = self.conn.mav
+        if name == "HEARTBEAT":
+            base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+            if self.armed:
+                base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+            status = mavlink.MAV_STATE_ACTIVE if self.armed else mavlink.MAV_STATE_STANDBY
+            mav.heartbeat_send(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, base,
+                               self.custom_mode, status)
+        elif name == "LOCAL_POSITION_NED":
+            x, y, z = self.p[0] + self.drift[0], self.p[1] + self.drift[1], self.p[2]
+            mav.local_position_ned_send(self._boot_ms(now), x, y, z, *self.v)
+        elif name == "ATTITUDE":
+            # small-angle tilt from the commanded horizontal acceleration, in the body frame
+            c, s = math.cos(self.yaw), math.sin(self.yaw)
+            a_fwd = c * self.a_cmd[0] + s * self.a_cmd[1]
+            a_right = -s * self.a_cmd[0] + c * self.a_cmd[1]
+            pitch, roll = math.atan2(-a_fwd, GRAVITY), math.atan2(a_right, GRAVITY)
+            mav.attitude_send(self._boot_ms(now), roll, pitch, self.yaw, 0.0, 0.0, self.yaw_rate)
+
+    def _ack(self, command, result, m, now):
+        try:
+            self.conn.mav.command_ack_send(int(command), int(result), 0, 0,
+                                           m.get_srcSystem(), m.get_srcComponent())
+            self.acks_sent.append((now, int(command), int(result)))
+        except Exception:  # noqa: BLE001
+            self.ignored["send_error"] += 1
+
+    def _handle(self, m, now):
+        mtype = m.get_type()
+        if mtype == "SET_POSITION_TARGET_LOCAL_NED":
+            self._handle_setpoint(m, now)
+        elif mtype in ("COMMAND_LONG", "COMMAND_INT"):
+            if int(m.target_system) != self.sysid or int(m.target_component) not in (0, self.compid):
+                self.ignored["command_not_for_us"] += 1
+                return
+            self._ack(m.command, self._command(m, now), m, now)
+        else:
+            self.ignored[mtype] += 1
+
+    def _handle_setpoint(self, m, now):
+        if int(m.target_system) not in (0, self.sysid) or int(m.target_component) not in (0, self.compid):
+            self.ignored["setpoint_not_for_us"] += 1
+            return
+        if int(m.coordinate_frame) != mavlink.MAV_FRAME_LOCAL_NED:
+            self.ignored["setpoint_frame"] += 1
+            return
+        tm = int(m.type_mask)
+        pos = np.array([_field(v, tm & b) for v, b in zip((m.x, m.y, m.z), _POS_BITS)])
+        vel = np.array([_field(v, tm & b) for v, b in zip((m.vx, m.vy, m.vz), _VEL_BITS)])
+        acc = np.array([_field(v, tm & b) for v, b in zip((m.afx, m.afy, m.afz), _ACC_BITS)])
+        used = np.isfinite(pos).any() or np.isfinite(vel).any() or np.isfinite(acc).any()
+        if not used or (np.isfinite(acc).any() and tm & mavlink.POSITION_TARGET_TYPEMASK_FORCE_SET):
+            self.ignored["setpoint_invalid"] += 1
+            return
+        self.sp_pos, self.sp_vel, self.sp_acc = pos, vel, acc
+        self.sp_yaw = _field(m.yaw, tm & mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE)
+        self.last_setpoint_type_mask = tm
+        self.setpoints_received += 1
+        if self._sp_last_t is None or now - self._sp_last_t > STREAM_GAP_S:
+            self._sp_stream_start = now
+        self._sp_last_t = now
+
+    def _command(self, m, now) -> int:
+        cmd = int(m.command)
+        R = mavlink
+        if cmd == R.MAV_CMD_DO_SET_MODE:
+            if not int(m.param1) & R.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+                return R.MAV_RESULT_UNSUPPORTED
+            main, sub = int(round(m.param2)), int(round(m.param3))
+            if main == PX4_MAIN_MODE_OFFBOARD:
+                if not self.streaming(now):
+                    self._event(now, "OFFBOARD denied: no setpoint stream (>= 2 Hz for 1 s)")
+                    return R.MAV_RESULT_DENIED
+                self._set_mode("OFFBOARD", now, "commanded")
+                return R.MAV_RESULT_ACCEPTED
+            if main == PX4_MAIN_MODE_AUTO and sub == PX4_AUTO_SUB_LOITER:
+                self._set_mode("HOLD", now, "commanded")
+                return R.MAV_RESULT_ACCEPTED
+            if main == PX4_MAIN_MODE_AUTO and sub == PX4_AUTO_SUB_LAND:
+                self._set_mode("LAND", now, "commanded")
+                return R.MAV_RESULT_ACCEPTED
+            return R.MAV_RESULT_DENIED
+        if cmd == R.MAV_CMD_NAV_LAND:
+            self._set_mode("LAND", now, "commanded")
+            return R.MAV_RESULT_ACCEPTED
+        if cmd == R.MAV_CMD_COMPONENT_ARM_DISARM:
+            force = int(round(m.param2)) == ARM_FORCE_MAGIC
+            if int(round(m.param1)) == 1:
+                if self.armed:
+                    return R.MAV_RESULT_ACCEPTED
+                if self.mode in ("OFFBOARD", "HOLD") and self.streaming(now):
+                    self.armed = True
+                    self._event(now, f"armed in {self.mode}")
+                    return R.MAV_RESULT_ACCEPTED
+                self._event(now, f"arming rejected in {self.mode} "
+                                 "(needs OFFBOARD/HOLD and a setpoint stream)")
+                return R.MAV_RESULT_TEMPORARILY_REJECTED
+            if self.on_ground or force:
+                if self.armed:
+                    self.armed = False
+                    self._event(now, "disarmed" + (" (forced)" if force else ""))
+                return R.MAV_RESULT_ACCEPTED
+            return R.MAV_RESULT_TEMPORARILY_REJECTED
+        if cmd == R.MAV_CMD_SET_MESSAGE_INTERVAL:
+            names = {R.MAVLINK_MSG_ID_LOCAL_POSITION_NED: "LOCAL_POSITION_NED",
+                     R.MAVLINK_MSG_ID_ATTITUDE: "ATTITUDE", R.MAVLINK_MSG_ID_HEARTBEAT: "HEARTBEAT"}
+            name = names.get(int(round(m.param1)))
+            interval = float(m.param2)
+            if name is None or not math.isfinite(interval):
+                return R.MAV_RESULT_UNSUPPORTED
+            if interval < 0:
+                period = None
+            elif interval == 0:
+                period = 1.0 if name == "HEARTBEAT" else self.default_period
+            else:
+                period = interval * 1e-6
+            self._period[name] = period
+            self._next_due[name] = now if period is not None else math.inf
+            return R.MAV_RESULT_ACCEPTED
+        return R.MAV_RESULT_UNSUPPORTED
+
+    # -- physics -----------------------------------------------------------------------------
+    def _control(self) -> tuple[np.ndarray, float]:
+        """(commanded acceleration NED, yaw setpoint or NaN) for the current mode."""
+        if self.mode == "OFFBOARD":
+            a = np.zeros(3)
+            for i in range(3):
+                pos, vel, acc = self.sp_pos[i], self.sp_vel[i], self.sp_acc[i]
+                has_p, has_v, has_a = math.isfinite(pos), math.isfinite(vel), math.isfinite(acc)
+                if has_p or has_v:
+                    v_sp = (vel if has_v else 0.0) + (self.kp * (pos - self.p[i]) if has_p else 0.0)
+                    a[i] = (acc if has_a else 0.0) + self.kv * (v_sp - self.v[i])
+                elif has_a:
+                    a[i] = acc
+                else:
+                    a[i] = -self.kv * self.v[i]
+            return a, self.sp_yaw
+        if self.mode == "LAND":
+            a = self.kv * (self.kp * (self.hold_pos - self.p) - self.v)
+            a[2] = self.kv * (LAND_SPEED - self.v[2])
+            return a, math.nan
+        # HOLD
+        return self.kv * (self.kp * (self.hold_pos - self.p) - self.v), math.nan
+
+    def physics_step(self, dt: float, disturbance_ned=(0.0, 0.0, 0.0), now: float | None = None) -> None:
+        """Advance the model by dt seconds (see the module docstring)."""
+        dt = float(dt)
+        if self.crashed or not (dt > 0 and math.isfinite(dt)):
+            return
+        now = self._t_last if now is None else float(now)
+        if self.vio_sigma > 0:
+            self.drift += self.rng.normal(0.0, self.vio_sigma * math.sqrt(dt / 0.1), size=2)
+        d = np.asarray(disturbance_ned, dtype=np.float64).reshape(3)
+        if not np.all(np.isfinite(d)):
+            d = np.zeros(3)
+        if not self.armed:
+            self.a_cmd[:] = 0.0
+            self.yaw_rate = 0.0
+            if self.on_ground:
+                self.v[:] = 0.0
+                self.p[2] = self.ground_z
+                return
+            a = np.array([0.0, 0.0, GRAVITY]) + d  # disarmed in the air: falls
+        else:
+            a_cmd, yaw_sp = self._control()
+            n = float(np.linalg.norm(a_cmd))
+            if n > self.a_max:
+                a_cmd *= self.a_max / n
+            self.a_cmd = a_cmd
+            if math.isfinite(yaw_sp):
+                rate = wrap_pi(yaw_sp - self.yaw) / YAW_TAU
+                self.yaw_rate = float(np.clip(rate, -YAW_RATE_MAX, YAW_RATE_MAX))
+            else:
+                self.yaw_rate = 0.0
+            self.yaw = float(wrap_pi(self.yaw + self.yaw_rate * dt))
+            a = a_cmd + d
+            if self.on_ground and a[2] >= 0.0:  # resting on the ground: no sliding, no sinking
+                self._touch_down(now)
+                return
+        self.v += a * dt
+        self.p += self.v * dt
+        if self.p[2] >= self.ground_z:
+            self._touch_down(now)
+
+    def _touch_down(self, now):
+        self.p[2] = self.ground_z
+        self.v[:] = 0.0
+        if self.armed and self.mode == "LAND":
+            self.armed = False
+            self._event(now, "landed: disarmed")
+
+
+def main(argv=None) -> int:
+    """The demo: a test vehicle sending to 127.0.0.1:port, serviced and integrated at 200 Hz."""
+    ap = argparse.ArgumentParser(prog="python -m circumnav_jax.sitl.test_vehicle",
+                                 description="A simulated MAVLink test vehicle (a test fixture and demo).")
+    ap.add_argument("--port", type=int, default=14540, help="the companion's UDP port on 127.0.0.1")
+    ap.add_argument("--host", default="127.0.0.1")
+    ap.add_argument("--sysid", type=int, default=1)
+    ap.add_argument("--duration", type=float, default=None, help="seconds to run (default: until Ctrl-C)")
+    ap.add_argument("--vio-sigma", type=float, default=0.0)
+    ap.add_argument("--rate", type=float, default=200.0, help="service and physics rate (Hz)")
+    args = ap.parse_args(argv)
+    dt = 1.0 / args.rate
+    veh = TestVehicle(args.sysid, (args.host, args.port), vio_sigma=args.vio_sigma)
+    t0 = time.monotonic()
+    t_next = t0
+    shown = 0
+    print(f"test vehicle sysid {args.sysid} -> {args.host}:{args.port} ({args.rate:g} Hz)", flush=True)
+
+    def stop(signum, frame):  # SIGINT or SIGTERM: print the final state and exit
+        raise KeyboardInterrupt
+
+    # installed explicitly: a process started as a background job of a non-interactive shell
+    # inherits SIGINT ignored, and Python then installs no KeyboardInterrupt handler
+    signal.signal(signal.SIGINT, stop)
+    signal.signal(signal.SIGTERM, stop)
+    try:
+        while args.duration is None or time.monotonic() - t0 < args.duration:
+            now = time.monotonic()
+            veh.service(now)
+            veh.physics_step(dt, now=now)
+            for t, text in veh.events[shown:]:
+                print(f"[{t - t0:7.3f}] {text}", flush=True)
+            shown = len(veh.events)
+            t_next += dt
+            delay = t_next - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            else:
+                t_next = time.monotonic()  # fell behind: do not try to catch up
+    except KeyboardInterrupt:
+        pass
+    finally:
+        p, v, yaw = veh.truth
+        print(f"final: mode {veh.mode} armed {veh.armed} pos_ned {np.round(p, 3).tolist()} "
+              f"yaw_ned {yaw:.3f}", flush=True)
+        veh.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,99 @@
+"""Sweeps: grid parsing, one compiled function per sweep, interruption and resume with identical numbers."""
+
+import jax
+import numpy as np
+import pytest
+
+from circumnav_jax.experiment import sweep
+from circumnav_jax.sim.scenario import Scenario, default_params
+from circumnav_jax.studies import relative_localization as rl
+
+SC = Scenario(n_agents=2, n_steps=200, dt=0.1, burn_in_s=5.0)
+GRID = {"a": np.linspace(0.01, 0.5, 3), "vio_sigma": np.array([0.005, 0.01])}
+METRICS = ("mse_steady", "radial_steady", "nees_steady", "nis_steady")
+
+
+def test_parse_param():
+    n, v = sweep.parse_param("a=0.01:0.5:20")
+    assert n == "a" and v.size == 20 and v[0] == 0.01 and v[-1] == 0.5
+    n, v = sweep.parse_param("vio_sigma=0.005,0.01")
+    np.testing.assert_array_equal(v, [0.005, 0.01])
+    for bad in ("a", "nope=1,2", "a=1:2", "a=x,y", "a=0:1:0", "a=nan"):
+        with pytest.raises(ValueError):
+            sweep.parse_param(bad)
+
+
+@pytest.fixture(scope="module")
+def full_and_resumed(tmp_path_factory):
+    d = tmp_path_factory.mktemp("sweeps")
+    spec = sweep.SweepSpec("relative-localization", GRID, trials=5, seed=2, grid_rows=2, trial_chunk=3)
+    full = sweep.run_sweep(spec, str(d / "full.zarr"), scenario=SC, progress=False)
+    part = sweep.run_sweep(spec, str(d / "resumed.zarr"), scenario=SC, progress=False, max_blocks=2)  # "crash"
+    rest = sweep.run_sweep(spec, str(d / "resumed.zarr"), scenario=SC, progress=False)
+    return d, spec, full, part, rest
+
+
+def test_interrupted_sweep_resumes_with_identical_numbers(full_and_resumed):
+    d, spec, full, part, rest = full_and_resumed
+    assert full["complete"] and full["blocks"] == 4 and not part["complete"] and part["blocks_done"] == 2
+    assert rest["complete"] and rest["blocks_skipped"] == 2 and rest["blocks_computed_now"] == 2
+    a, b = sweep.open_sweep(str(d / "full.zarr")), sweep.open_sweep(str(d / "resumed.zarr"))
+    for m in METRICS:
+        assert not np.any(np.isnan(a[m].values))
+        np.testing.assert_array_equal(a[m].values, b[m].values)  # bit for bit: same blocks, same function
+    assert a.attrs["seed"] == 2 and a.attrs["study"] == "relative-localization" and a.attrs["git_commit"]
+    assert a["mse_steady"].dims == ("a", "vio_sigma", "trial", "method")
+
+
+def test_sweep_values_are_the_study_trial_at_each_grid_point(full_and_resumed):
+    d, spec, *_ = full_and_resumed
+    ds = sweep.open_sweep(str(d / "full.zarr"))
+    p = default_params()
+    p = sweep.set_param(sweep.set_param(p, "a", np.asarray(GRID["a"][2])), "vio_sigma", np.asarray(GRID["vio_sigma"][1]))
+    key = jax.random.fold_in(jax.random.PRNGKey(2), 4)  # trial 4: in the last, padded trial block
+    out = jax.jit(lambda k: rl.trial(k, p, SC))(key)
+    for i, m in enumerate(rl.METHODS):
+        np.testing.assert_allclose(ds["mse_steady"].values[2, 1, 4, i], float(out[m]["mse_steady"]), rtol=1e-12)
+
+
+def test_block_sizes_do_not_change_the_numbers(full_and_resumed, tmp_path):
+    d, spec, *_ = full_and_resumed
+    other = spec._replace(grid_rows=1, trial_chunk=5)
+    sweep.run_sweep(other, str(tmp_path / "other.zarr"), scenario=SC, progress=False)
+    a, b = sweep.open_sweep(str(d / "full.zarr")), sweep.open_sweep(str(tmp_path / "other.zarr"))
+    for m in METRICS:  # same draws; only XLA's vector width may differ between block shapes
+        np.testing.assert_allclose(a[m].values, b[m].values, rtol=1e-12, atol=1e-14)
+
+
+def test_a_different_sweep_in_the_same_store_is_refused(full_and_resumed):
+    d, spec, *_ = full_and_resumed
+    with pytest.raises(ValueError, match="different sweep"):
+        sweep.run_sweep(spec._replace(trials=6), str(d / "full.zarr"), scenario=SC, progress=False)
+
+
+def test_a_local_dask_cluster_gives_identical_numbers(full_and_resumed, tmp_path):
+    from distributed import Client, LocalCluster
+
+    d, spec, *_ = full_and_resumed
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
+            Client(cluster) as client:
+        r = sweep.run_sweep(spec, str(tmp_path / "dask.zarr"), scenario=SC, progress=False, scheduler=client)
+    assert r["complete"] and r["blocks_computed_now"] == 4
+    a, b = sweep.open_sweep(str(d / "full.zarr")), sweep.open_sweep(str(tmp_path / "dask.zarr"))
+    for m in METRICS:
+        np.testing.assert_array_equal(a[m].values, b[m].values)
+
+
+def test_sweep_bias_study_writes_figures_and_table(tmp_path):
+    from circumnav_jax.studies import sweep_bias
+
+    s = sweep_bias.run(str(tmp_path), a_values=[0.01, 0.3], vio_values=[0.005, 0.02], trials=4, scenario=SC,
+                       progress=False, trial_chunk=4)
+    for f in s["figures"]:
+        assert (tmp_path / f).stat().st_size > 0
+    assert set(s["figures"]) == {"heatmap_rmse.png", "heatmap_radial_bias.png", "vs_vio_sigma.png"}
+    assert "| VIO sigma |" in (tmp_path / "report.md").read_text()
+    # only the modified KF depends on a: the classical KF's numbers are identical along a
+    kf = np.asarray(s["rmse_steady"]["kf"])
+    np.testing.assert_array_equal(kf[0], kf[1])
+    assert not np.array_equal(np.asarray(s["rmse_steady"]["modified_kf"])[0], np.asarray(s["rmse_steady"]["modified_kf"])[1])

@@ -1,0 +1,98 @@
+"""What makes reverse mode cheaper without changing it: the cotangent barriers
+(circumnav_jax.numerics.adjoint), the closed-form derivative of the symmetric inverses (smallmat) and
+the residuals the closed loop saves under remat. Each: the same values, the same derivative."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from circumnav_jax.numerics import adjoint
+from circumnav_jax.sim import closed_loop
+from circumnav_jax.numerics import smallmat as sm
+from circumnav_jax.experiment import tuning as tu
+
+
+def _f(x, one):
+    a = jnp.sin(x) * x
+    b = adjoint.barrier((a, x > 0, jnp.arange(3)), one)  # bool and int leaves pass through
+    return jnp.sum(b[0] ** 2 * jnp.where(b[1], 1.0, -2.0)) + jnp.sum(b[2])
+
+
+def test_barrier_is_the_identity_with_the_same_derivative():
+    x = jnp.linspace(-2.0, 3.0, 7)
+    one = adjoint.runtime_one(x)
+    assert float(one) == 1.0
+    assert float(_f(x, one)) == float(_f(x, None))
+    g = jax.grad(_f)(x, one)
+    g0 = jax.grad(_f)(x, None)
+    np.testing.assert_array_equal(np.asarray(g), np.asarray(g0))  # x / 1 is exact
+    # the mechanism: the cotangent division survives compilation (it is what stops XLA
+    # from copying the cotangent's computation into each consumer)
+    hlo = jax.jit(jax.grad(_f)).lower(x, one).compile().as_text()
+    assert " divide(" in hlo
+
+
+def _tuner_grad(names=("kp", "kv", "k_rho", "U1", "a", "q_scale")):
+    """The tuner's gradient on a 1 s, 2-trial problem (traced afresh: monkeypatches apply)."""
+    prob = tu.problem(horizon_s=1.0)
+    tn = tu.Tuner(prob, names, 2, devices=jax.devices()[:1])
+    return tn.loss_and_grad(tn.z0() + 0.03, tn.keys(jax.random.PRNGKey(5), 2))[1]
+
+
+def test_tuning_gradient_unchanged_by_the_barriers(monkeypatch):
+    """The tuner's gradient with the barriers (closed loop, relative filters, DKF) and with
+    adjoint.barrier replaced by the identity: the same up to the order of XLA's sums
+    (relative 1e-12 on a 1 s, 2-trial problem)."""
+    g_barriers = _tuner_grad()
+    monkeypatch.setattr(adjoint, "barrier", lambda tree, one: tree)
+    g_plain = _tuner_grad()
+    assert np.all(np.abs(g_barriers) > 0)
+    np.testing.assert_allclose(g_barriers, g_plain, rtol=1e-12, atol=1e-15)
+
+
+def test_tuning_gradient_unchanged_by_the_saved_residuals(monkeypatch):
+    """Saving the visibility mask and the UWB ranges under remat (closed_loop.REMAT_SAVED)
+    instead of recomputing them: the same gradient (relative 1e-12, the order of XLA's sums)."""
+    g_saved = _tuner_grad()
+    monkeypatch.setattr(closed_loop, "REMAT_SAVED", ())
+    g_recomputed = _tuner_grad()
+    assert np.all(np.abs(g_saved) > 0)
+    np.testing.assert_allclose(g_saved, g_recomputed, rtol=1e-12, atol=1e-15)
+
+
+@pytest.mark.parametrize("n, inv, closed_form", [(3, sm.inv3_sym, sm._inv3_sym_cofactors),
+                                                 (4, sm.inv4_sym, sm._inv4_sym_blocks)])
+def test_symmetric_inverse_derivative_written_out(n, inv, closed_form):
+    """inv3_sym / inv4_sym: the closed form's values bit for bit, and its derivative
+    (dY = -Y dX Y written out) equal to autodiff through the closed form to rounding
+    (relative 1e-12), in reverse and forward mode, on a batch of SPD matrices with a
+    broadcast (unbatched) entry."""
+    rng = np.random.default_rng(3)
+    L = rng.normal(size=(n, n, 5))
+    A = np.einsum("ikb,jkb->ijb", L, L) + 0.5 * np.eye(n)[:, :, None]
+    A[0, 0] = 2.0 + A[0, 0].mean()  # one entry shared by the batch (shape ())
+
+    def entries(A):  # entry (0, 0) unbatched: its cotangent is summed over the batch
+        return [[A[i, j] if (i, j) != (0, 0) else A[0, 0, 0] for j in range(n)] for i in range(n)]
+
+    def loss(f):
+        def g(A):
+            Y = f(entries(A))
+            return sum(jnp.sum(jnp.sin((i + 1) * Y[i][j] + j)) for i in range(n) for j in range(n))
+        return g
+
+    Y, Y0 = inv(entries(A)), closed_form(entries(A))
+    for i in range(n):
+        for j in range(n):
+            np.testing.assert_array_equal(np.asarray(Y[i][j]), np.broadcast_to(np.asarray(Y0[i][j]), (5,)))
+            assert Y[i][j] is Y[j][i]  # exactly symmetric
+    Aj = jnp.asarray(A)
+    np.testing.assert_allclose(jax.grad(loss(inv))(Aj), jax.grad(loss(closed_form))(Aj), rtol=1e-12, atol=1e-14)
+    t = jnp.asarray(rng.normal(size=A.shape))
+    t = t + jnp.swapaxes(t, 0, 1)
+    np.testing.assert_allclose(jax.jvp(loss(inv), (Aj,), (t,))[1], jax.jvp(loss(closed_form), (Aj,), (t,))[1],
+                               rtol=1e-12)
+    # a structural zero (the int 0 of smallmat) is a float zero to the inverse
+    D = [[2.0 if i == j else sm.ZERO for j in range(n)] for i in range(n)]
+    assert float(inv(D)[0][0]) == 0.5 and float(inv(D)[0][1]) == 0.0
