@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from circumnav_jax.numerics import vecmath
-from circumnav_jax.sim.visibility import wrap_angle
+from circumnav_jax.numerics.angles import wrap_angle
 
 __all__ = ["ControlParams", "default_control_params", "oscillator_gains", "oscillator_step",
            "desired_states", "desired_xy", "saturate", "saturate_xy", "formation_control", "formation_control_xy", "yaw_control", "bearing_phase"]

@@ -60,6 +60,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from circumnav_jax.numerics.angles import wrap_angle_np
+
 __all__ = ["UlogDataError", "UlogTrack", "Displacements", "load_ulog", "displacements",
            "wrap_angle", "quat_yaw", "ned_frd_to_enu_flu", "LOCAL_POSITION", "ATTITUDE"]
 
@@ -143,8 +145,8 @@ class Displacements:
 # -- frames --------------------------------------------------------------------------------
 
 def wrap_angle(a):
-    """Angle(s) wrapped to (-pi, pi]."""
-    return np.pi - np.mod(np.pi - np.asarray(a, dtype=np.float64), 2 * np.pi)
+    """Angle(s) wrapped to (-pi, pi] (float64)."""
+    return wrap_angle_np(np.asarray(a, dtype=np.float64))
 
 
 def _qmul(p, q):

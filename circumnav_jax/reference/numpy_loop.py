@@ -11,14 +11,14 @@ from __future__ import annotations
 
 import numpy as np
 
+from circumnav_jax.numerics.angles import wrap_angle_np
 from circumnav_jax.reference import numpy_filters as nr
 
 __all__ = ["wrap_angle", "waypoint_reference", "is_visible", "oscillator_step", "desired_states", "saturate",
            "formation_control", "yaw_control", "closed_loop_numpy"]
 
 
-def wrap_angle(a):
-    return np.pi - np.mod(np.pi - a, 2.0 * np.pi)
+wrap_angle = wrap_angle_np  # the NumPy oracles' wrap, (-pi, pi]
 
 
 def waypoint_reference(t, waypoints, speed):

@@ -35,6 +35,7 @@ from circumnav_jax.control import formation_control as fc
 from circumnav_jax.estimation import uwb_preprocessing
 from circumnav_jax.sim import visibility
 from circumnav_jax.estimation.event_triggered_dkf import DkfParams, FlatNeighbours, TargetFilter, ci_dkf
+from circumnav_jax.numerics.angles import wrap_angle
 from circumnav_jax.sim.open_loop import StereoParams, link_table, neighbour_table
 from circumnav_jax.estimation.relative_kf import RelativeFilter, modified_kf
 from circumnav_jax.sim.scenario import Params, Scenario
@@ -576,7 +577,7 @@ def _loop(first, block_noise, S, scenario: Scenario, params: Params, cl: ClosedL
         ag_new = ag_new._replace(**{f: jax.tree_util.tree_map(lambda a, b: jnp.where(alive, a, b), getattr(ag_new, f),
                                                               getattr(ag, f))
                                     for f in AgentState._fields if f != "rel"})
-        psi_new = jnp.where(alive, visibility.wrap_angle(psi + cmd.u_psi), psi)
+        psi_new = jnp.where(alive, wrap_angle(psi + cmd.u_psi), psi)
         carry = ((px_new, py_new, vx_new, vy_new), xt_new, psi_new, uwb, ag_new)
 
         def view():

@@ -17,7 +17,7 @@ import numpy as np
 from circumnav_jax.numerics import vecmath
 
 __all__ = ["Occluders", "no_occluders", "segment_hits_circle", "segment_hits_box", "line_of_sight",
-           "in_field_of_view", "is_visible", "is_visible_xy", "wrap_angle"]
+           "in_field_of_view", "is_visible", "is_visible_xy"]
 
 
 class Occluders(NamedTuple):
@@ -29,21 +29,6 @@ class Occluders(NamedTuple):
 
 def no_occluders(dtype=np.float64) -> Occluders:
     return Occluders(circles=np.zeros((0, 3), dtype), boxes=np.zeros((0, 5), dtype))
-
-
-_TWO_PI_HI = float(np.float32(2.0 * np.pi))  # 2 pi = hi + lo, k * hi exact for |k| < 2^29
-_TWO_PI_LO = float(2.0 * np.pi - _TWO_PI_HI)
-
-
-def wrap_angle(a):
-    """Wrap to (-pi, pi] (DESIGN pitfall 2): a - 2 pi k, k = round(a / 2 pi), with 2 pi in two
-    parts (within an ulp of the exact remainder; elementwise arithmetic, which vectorises,
-    where ``fmod`` is a scalar library call on CPU)."""
-    a = jnp.asarray(a)
-    k = jnp.round(a * (1.0 / (2.0 * np.pi)))
-    y = (a - k * _TWO_PI_HI) - k * _TWO_PI_LO
-    y = jnp.where(y <= -np.pi, y + 2.0 * np.pi, y)
-    return jnp.where(y > np.pi, y - 2.0 * np.pi, y)
 
 
 def _hits_circle_xy(ax, ay, bx, by, cx, cy, r):

@@ -97,8 +97,9 @@ def run_sitl(n_agents: int = 3, duration_s: float = 60.0, *, fail_slot: int | No
     (SIGSTOP) and resumed (SIGCONT), a frozen neighbour; ``failsafe``: runtime failsafe
     settings for every agent; ``forge_at_s``: at that time an unsigned packet and one signed
     with a wrong key, both claiming to be agent 1, are sent to agent 0's link port."""
-    from circumnav_jax.sitl import world as sitl_world
     from circumnav_jax.agent.export import export_agent
+    from circumnav_jax.sitl.scoring import plot_sitl, sitl_metrics
+    from circumnav_jax.sitl.world_models import initial_poses
 
     if n_agents < 2:
         raise ValueError(f"--agents must be at least 2 (got {n_agents})")
@@ -120,7 +121,7 @@ def run_sitl(n_agents: int = 3, duration_s: float = 60.0, *, fail_slot: int | No
     key = secrets.token_hex(32)
     from circumnav_jax.studies.circumnavigation import WAYPOINTS
 
-    p0, _ = sitl_world.initial_poses(n_agents, WAYPOINTS[0])  # the launch layout, surveyed
+    p0, _ = initial_poses(n_agents, WAYPOINTS[0])  # the launch layout, surveyed
     env = _onboard_env()
     procs, cfg_paths = [], []
     for i in range(n_agents):
@@ -208,8 +209,8 @@ def run_sitl(n_agents: int = 3, duration_s: float = 60.0, *, fail_slot: int | No
     with open(os.path.join(out_dir, "world.json")) as fh:
         wres = json.load(fh)
     truth = dict(np.load(os.path.join(out_dir, "truth.npz")))
-    metrics = sitl_world.sitl_metrics(truth, rho=float(manifest["params"]["cl.control.rho"]), settle_s=settle_s,
-                                      fail_at_s=fail_at_s if fail_slot is not None else None)
+    metrics = sitl_metrics(truth, rho=float(manifest["params"]["cl.control.rho"]), settle_s=settle_s,
+                           fail_at_s=fail_at_s if fail_slot is not None else None)
     stats = {}
     for i in range(n_agents):
         path = os.path.join(out_dir, f"agent{i}.stats.json")
@@ -241,7 +242,7 @@ def run_sitl(n_agents: int = 3, duration_s: float = 60.0, *, fail_slot: int | No
         "out_dir": out_dir,
     }
     try:
-        sitl_world.plot_sitl(truth, metrics, os.path.join(out_dir, "sitl.png"))
+        plot_sitl(truth, metrics, os.path.join(out_dir, "sitl.png"))
     except Exception as e:  # noqa: BLE001 - the numbers matter more than the figure
         report["plot_error"] = repr(e)
     report = json.loads(json.dumps(report, default=float))  # the same keys as sitl.json (agent ids as strings)

@@ -1,8 +1,9 @@
 """A simulated test vehicle that speaks MAVLink 2 like a PX4 multicopter, for tests and demos.
 
 It is a test fixture and a demo, not an autopilot: it imitates only the behaviour the
-companion link (:mod:`circumnav_onboard.px4`) needs, with a point-mass model. Standard
-library + numpy + pymavlink only; never imports ``circumnav_jax``.
+companion link (:mod:`circumnav_onboard.px4`) needs, with a point-mass model
+(:mod:`circumnav_jax.sitl.vehicle_dynamics`). Standard library + numpy + pymavlink +
+:mod:`circumnav_onboard.px4` only; of ``circumnav_jax`` it imports only that model.
 
 Connection: like a SITL autopilot it sends (``udpout``) to the companion's port, and the
 companion (``Px4Link`` with ``udpin``) replies to the sender's address.
@@ -43,18 +44,9 @@ Modes and rules:
   the interval (us), 0 the default, -1 off; ACCEPTED; for other messages UNSUPPORTED.
   Other commands: UNSUPPORTED.
 
-Physics (:meth:`TestVehicle.physics_step`): a double integrator p' = v, v' = a +
-disturbance. Per axis, in OFFBOARD, with the stored setpoint: a = a_ff (if set) + kv * (v_sp
-(if set, else 0) + kp * (p_sp - p) (if set) - v) when a velocity or a position is set
-(the PX4 cascade: position P loop -> velocity P loop -> acceleration), an axis with
-nothing set brakes (a = -kv v); HOLD holds the position where Hold began; the acceleration
-vector is clipped to a_max. Disarmed on the ground: no motion; the ground (z_ned >=
-ground) stops any descent. Yaw follows a yaw setpoint at rate wrap(yaw_sp - yaw) / 0.3 s,
-clipped to 3 rad/s.
-
-VIO drift: the reported LOCAL_POSITION_NED x, y = truth + a random walk whose increment
-per 0.1 s has standard deviation vio_sigma (numpy Generator(seed); advanced in
-physics_step, scaled by sqrt(dt / 0.1)). Velocity and yaw are reported true.
+Physics (:meth:`TestVehicle.physics_step`) and VIO drift: the point-mass model of
+:class:`circumnav_jax.sitl.vehicle_dynamics.PointMassVehicle` (its module docstring), which
+:class:`TestVehicle` extends with the MAVLink side.
 
 ``fail()`` simulates a crash: from then on the vehicle sends nothing, discards its input
 and stops moving.
@@ -79,18 +71,16 @@ import numpy as np
 
 from circumnav_onboard.px4 import (ARM_FORCE_MAGIC, PX4_AUTO_SUB_LAND, PX4_AUTO_SUB_LOITER,
                                    PX4_MAIN_MODE_AUTO, PX4_MAIN_MODE_OFFBOARD, drain_messages,
-                                   encode_custom_mode, mavlink, mavutil, wrap_pi)
+                                   encode_custom_mode, mavlink, mavutil)
+
+from circumnav_jax.sitl.vehicle_dynamics import GRAVITY, PointMassVehicle
 
 __all__ = ["TestVehicle", "main"]
 
 _MODES = {"HOLD": (PX4_MAIN_MODE_AUTO, PX4_AUTO_SUB_LOITER), "LAND": (PX4_MAIN_MODE_AUTO, PX4_AUTO_SUB_LAND),
           "OFFBOARD": (PX4_MAIN_MODE_OFFBOARD, 0)}
-LAND_SPEED = 0.7  # m/s
-YAW_RATE_MAX = 3.0  # rad/s
-YAW_TAU = 0.3  # s
 STREAM_GAP_S = 0.5  # a gap longer than this breaks the proof-of-life stream
 STREAM_MIN_S = 1.0  # the stream must have lasted this long before OFFBOARD / ARM
-GRAVITY = 9.81
 
 _TM = mavlink  # short alias for the type_mask bits
 _POS_BITS = (_TM.POSITION_TARGET_TYPEMASK_X_IGNORE, _TM.POSITION_TARGET_TYPEMASK_Y_IGNORE,
@@ -106,7 +96,7 @@ def _field(value: float, ignored: bool) -> float:
     return math.nan if ignored or not math.isfinite(value) else value
 
 
-class TestVehicle:
+class TestVehicle(PointMassVehicle):
     """A point-mass multicopter speaking MAVLink 2 (see the module docstring).
 
     Args:
@@ -140,29 +130,9 @@ class TestVehicle:
         self.conn.WIRE_PROTOCOL_VERSION = "2.0"
         self.conn.first_byte = False
 
-        self.p = np.array(position_ned, dtype=np.float64).reshape(3)
-        self.ground_z = float(self.p[2])
-        self.v = np.zeros(3)
-        self.yaw = float(wrap_pi(yaw_ned))
-        self.yaw_rate = 0.0
-        self.a_cmd = np.zeros(3)  # last commanded acceleration (for the reported tilt)
-        self.vio_sigma = float(vio_sigma)
-        self.rng = np.random.default_rng(seed)
-        self.drift = np.zeros(2)
+        super().__init__(position_ned, yaw_ned, vio_sigma, seed, kv, kp, a_max)
         self.com_of_loss_t = float(com_of_loss_t)
-        self.kv, self.kp, self.a_max = float(kv), float(kp), float(a_max)
         self.default_period = 1.0 / float(telemetry_hz)
-
-        self.mode = "HOLD"
-        self.armed = False
-        self.crashed = False
-        self.hold_pos = self.p.copy()
-        self.events: list[tuple[float, str]] = []
-        # the stored setpoint: NaN = not set
-        self.sp_pos = np.full(3, np.nan)
-        self.sp_vel = np.full(3, np.nan)
-        self.sp_acc = np.full(3, np.nan)
-        self.sp_yaw = math.nan
         self.setpoints_received = 0
         self.last_setpoint_type_mask: int | None = None
         self._sp_last_t: float | None = None
@@ -198,18 +168,6 @@ class TestVehicle:
     def _now(self, now):
         return float(self.clock() if now is None else now)
 
-    def _event(self, t, text):
-        self.events.append((float(t), text))
-
-    @property
-    def truth(self) -> tuple[np.ndarray, np.ndarray, float]:
-        """(true position NED (3,), true velocity NED (3,), true yaw NED)."""
-        return self.p.copy(), self.v.copy(), float(self.yaw)
-
-    @property
-    def on_ground(self) -> bool:
-        return self.p[2] >= self.ground_z - 1e-6
-
     @property
     def custom_mode(self) -> int:
         return encode_custom_mode(*_MODES[self.mode])
@@ -225,13 +183,6 @@ class TestVehicle:
         now = self._now(now)
         return (self._sp_last_t is not None and now - self._sp_last_t <= STREAM_GAP_S
                 and now - self._sp_stream_start >= STREAM_MIN_S)
-
-    def _set_mode(self, mode: str, now: float, why: str = "") -> None:
-        if mode != self.mode:
-            self._event(now, f"mode {self.mode} -> {mode}" + (f" ({why})" if why else ""))
-        self.mode = mode
-        if mode in ("HOLD", "LAND"):
-            self.hold_pos = self.p.copy()
 
     # -- service: receive, failsafes, send ---------------------------------------------------
     def service(self, now: float | None = None, max_messages: int = 1000) -> None:
@@ -387,76 +338,6 @@ class TestVehicle:
             self._next_due[name] = now if period is not None else math.inf
             return R.MAV_RESULT_ACCEPTED
         return R.MAV_RESULT_UNSUPPORTED
-
-    # -- physics -----------------------------------------------------------------------------
-    def _control(self) -> tuple[np.ndarray, float]:
-        """(commanded acceleration NED, yaw setpoint or NaN) for the current mode."""
-        if self.mode == "OFFBOARD":
-            a = np.zeros(3)
-            for i in range(3):
-                pos, vel, acc = self.sp_pos[i], self.sp_vel[i], self.sp_acc[i]
-                has_p, has_v, has_a = math.isfinite(pos), math.isfinite(vel), math.isfinite(acc)
-                if has_p or has_v:
-                    v_sp = (vel if has_v else 0.0) + (self.kp * (pos - self.p[i]) if has_p else 0.0)
-                    a[i] = (acc if has_a else 0.0) + self.kv * (v_sp - self.v[i])
-                elif has_a:
-                    a[i] = acc
-                else:
-                    a[i] = -self.kv * self.v[i]
-            return a, self.sp_yaw
-        if self.mode == "LAND":
-            a = self.kv * (self.kp * (self.hold_pos - self.p) - self.v)
-            a[2] = self.kv * (LAND_SPEED - self.v[2])
-            return a, math.nan
-        # HOLD
-        return self.kv * (self.kp * (self.hold_pos - self.p) - self.v), math.nan
-
-    def physics_step(self, dt: float, disturbance_ned=(0.0, 0.0, 0.0), now: float | None = None) -> None:
-        """Advance the model by dt seconds (see the module docstring)."""
-        dt = float(dt)
-        if self.crashed or not (dt > 0 and math.isfinite(dt)):
-            return
-        now = self._t_last if now is None else float(now)
-        if self.vio_sigma > 0:
-            self.drift += self.rng.normal(0.0, self.vio_sigma * math.sqrt(dt / 0.1), size=2)
-        d = np.asarray(disturbance_ned, dtype=np.float64).reshape(3)
-        if not np.all(np.isfinite(d)):
-            d = np.zeros(3)
-        if not self.armed:
-            self.a_cmd[:] = 0.0
-            self.yaw_rate = 0.0
-            if self.on_ground:
-                self.v[:] = 0.0
-                self.p[2] = self.ground_z
-                return
-            a = np.array([0.0, 0.0, GRAVITY]) + d  # disarmed in the air: falls
-        else:
-            a_cmd, yaw_sp = self._control()
-            n = float(np.linalg.norm(a_cmd))
-            if n > self.a_max:
-                a_cmd *= self.a_max / n
-            self.a_cmd = a_cmd
-            if math.isfinite(yaw_sp):
-                rate = wrap_pi(yaw_sp - self.yaw) / YAW_TAU
-                self.yaw_rate = float(np.clip(rate, -YAW_RATE_MAX, YAW_RATE_MAX))
-            else:
-                self.yaw_rate = 0.0
-            self.yaw = float(wrap_pi(self.yaw + self.yaw_rate * dt))
-            a = a_cmd + d
-            if self.on_ground and a[2] >= 0.0:  # resting on the ground: no sliding, no sinking
-                self._touch_down(now)
-                return
-        self.v += a * dt
-        self.p += self.v * dt
-        if self.p[2] >= self.ground_z:
-            self._touch_down(now)
-
-    def _touch_down(self, now):
-        self.p[2] = self.ground_z
-        self.v[:] = 0.0
-        if self.armed and self.mode == "LAND":
-            self.armed = False
-            self._event(now, "landed: disarmed")
 
 
 def main(argv=None) -> int:

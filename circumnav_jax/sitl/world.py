@@ -40,13 +40,17 @@ Entry points: :func:`run_world` (config dict, optional stop event) and
 ``python -m circumnav_jax.sitl.world CONFIG.json`` (ends at t0 + duration_s, or cleanly on
 SIGTERM/SIGINT, writing its outputs either way). Outputs in ``out_dir``: ``truth.npz`` (also
 rewritten every ``flush_every_s`` during the run, so a crash leaves data), ``world.json``
-(metrics, counts, timing, events) and ``world.png`` (:func:`plot_sitl`).
+(metrics, counts, timing, events) and ``world.png``
+(:func:`~circumnav_jax.sitl.scoring.plot_sitl`).
+
+The parts: the config keys and their validation in :mod:`circumnav_jax.sitl.config`, the
+world's models (target, visibility, stereo, start poses) in :mod:`circumnav_jax.sitl.world_models`,
+the metrics and the figure in :mod:`circumnav_jax.sitl.scoring`; here the world itself.
 """
 
 from __future__ import annotations
 
 import array
-import bisect
 import json
 import math
 import os
@@ -58,324 +62,22 @@ import time
 
 import numpy as np
 
-__all__ = ["TICK_HZ", "REQUIRED_KEYS", "OPTIONAL_KEYS", "default_config", "validate_config", "initial_poses",
-           "PathReference", "is_visible", "TargetWalker", "stereo_detection", "World", "run_world", "spacing_error_deg", "metric_series",
-           "sitl_metrics", "plot_sitl", "main"]
+from circumnav_jax.numerics.angles import wrap_angle_np
+from circumnav_jax.sitl.config import DT, TICK_HZ, validate_config
+from circumnav_jax.sitl.scoring import plot_sitl, sitl_metrics
+from circumnav_jax.sitl.world_models import (
+    SIM_DT,
+    TargetWalker,
+    _tuples,
+    enu_to_ned_yaw,
+    initial_poses,
+    stereo_detection,
+)
 
-TICK_HZ = 200
-DT = 1.0 / TICK_HZ
+__all__ = ["World", "run_world", "main"]
+
 DETECT_EVERY = 20  # ticks: 10 Hz detections
 LOG_EVERY = 20  # ticks: 10 Hz truth rows
-SIM_DT = 0.1  # the closed-loop simulator's step, whose disturbance diffusion the world matches
-
-REQUIRED_KEYS = ("n_agents", "t0", "duration_s", "mav_ports", "feed_ports", "out_dir")
-OPTIONAL_KEYS = ("fail_slot", "fail_at_s", "seed", "noise", "stereo", "path", "occluders", "init_radius",
-                 "altitude_m", "host", "vehicle", "metrics", "flush_every_s", "max_backlog_s", "plot")
-VEHICLE_KEYS = ("vio_sigma", "com_of_loss_t", "telemetry_hz", "kv", "kp", "a_max")
-METRIC_KEYS = ("rho", "settle_s", "reform_tol_deg", "hold_s")
-
-
-# ---- configuration ----------------------------------------------------------------------
-
-def _study_defaults():
-    """The circumnavigation study's path and occluders, the simulator's noise and stereo models."""
-    from circumnav_jax.sim.open_loop import StereoParams
-    from circumnav_jax.sim.scenario import NoiseParams
-    from circumnav_jax.studies import circumnavigation as study
-
-    sp = StereoParams()
-    return dict(
-        noise={k: float(v) for k, v in NoiseParams()._asdict().items()},
-        stereo={k: float(v) for k, v in sp._asdict().items()},
-        path=dict(waypoints=study.WAYPOINTS.tolist(), speed=0.5, jitter=0.05, kp=1.0, kv=2.0),
-        occluders=dict(circles=study.OCCLUDERS.tolist(), boxes=[]),
-    )
-
-
-def default_config() -> dict:
-    """Every optional key with its default (the required ones are absent)."""
-    d = _study_defaults()
-    return dict(fail_slot=None, fail_at_s=None, seed=0, init_radius=3.0, altitude_m=0.0, host="127.0.0.1",
-                vehicle={}, metrics=dict(rho=3.0, settle_s=15.0, reform_tol_deg=10.0, hold_s=10.0),
-                flush_every_s=10.0, max_backlog_s=0.25, plot=True, **d)
-
-
-def _err(key, msg, value):
-    return ValueError(f"config key {key!r}: {msg}, got {value!r}")
-
-
-def _num(key, v, lo=None, lo_open=False, hi=None, finite=True):
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise _err(key, "must be a number", v)
-    v = float(v)
-    if finite and not math.isfinite(v):
-        raise _err(key, "must be finite", v)
-    if lo is not None and (v <= lo if lo_open else v < lo):
-        raise _err(key, f"must be {'>' if lo_open else '>='} {lo}", v)
-    if hi is not None and v > hi:
-        raise _err(key, f"must be <= {hi}", v)
-    return v
-
-
-def _int(key, v, lo=None, hi=None):
-    if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
-        raise _err(key, "must be an integer", v)
-    v = int(v)
-    if (lo is not None and v < lo) or (hi is not None and v > hi):
-        raise _err(key, f"must be an integer in [{lo}, {hi}]", v)
-    return v
-
-
-def _sub(key, given, defaults, allowed):
-    if given is None:
-        return dict(defaults)
-    if not isinstance(given, dict):
-        raise _err(key, "must be an object", given)
-    unknown = sorted(k for k in given if k not in allowed and not k.startswith("_"))
-    if unknown:
-        raise ValueError(f"config key {key!r}: unknown keys {unknown}; allowed: {sorted(allowed)}")
-    out = dict(defaults)
-    out.update({k: v for k, v in given.items() if not k.startswith("_")})
-    return out
-
-
-def _table(key, v, width):
-    try:
-        a = np.asarray(v, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise _err(key, f"must be a list of [{width} numbers]", v) from None
-    if a.size == 0:
-        return np.zeros((0, width))
-    if a.ndim != 2 or a.shape[1] != width or not np.all(np.isfinite(a)):
-        raise _err(key, f"must be a list of [{width} finite numbers]", v)
-    return a
-
-
-def validate_config(config: dict) -> dict:
-    """The config with every default filled in, JSON-serialisable; ValueError naming the bad key.
-    Keys starting with "_" are comments."""
-    if not isinstance(config, dict):
-        raise ValueError(f"config must be a JSON object, got {type(config).__name__}")
-    cfg = {k: v for k, v in config.items() if not k.startswith("_")}
-    unknown = sorted(k for k in cfg if k not in REQUIRED_KEYS + OPTIONAL_KEYS)
-    if unknown:
-        raise ValueError(f"unknown config keys {unknown}; allowed: {sorted(REQUIRED_KEYS + OPTIONAL_KEYS)}")
-    missing = [k for k in REQUIRED_KEYS if k not in cfg]
-    if missing:
-        raise ValueError(f"missing config keys {missing}")
-    d = default_config()
-    out = {}
-    n = out["n_agents"] = _int("n_agents", cfg["n_agents"], 2, 0xFFFF)
-    out["t0"] = _num("t0", cfg["t0"], lo=0.0, lo_open=True)
-    out["duration_s"] = _num("duration_s", cfg["duration_s"], lo=0.0, lo_open=True)
-    for key in ("mav_ports", "feed_ports"):
-        ports = cfg[key]
-        if not isinstance(ports, (list, tuple)) or len(ports) != n:
-            raise _err(key, f"must be a list of n_agents = {n} ports", ports)
-        out[key] = [_int(f"{key}[{i}]", p, 1, 65535) for i, p in enumerate(ports)]
-    if len(set(out["mav_ports"] + out["feed_ports"])) != 2 * n:
-        raise ValueError("config keys 'mav_ports' and 'feed_ports' must be 2 * n_agents distinct ports")
-    od = cfg["out_dir"]
-    if not isinstance(od, str) or not od:
-        raise _err("out_dir", "must be a non-empty path", od)
-    out["out_dir"] = od
-    fs = cfg.get("fail_slot")
-    out["fail_slot"] = None if fs is None else _int("fail_slot", fs, 0, n - 1)
-    fa = cfg.get("fail_at_s")
-    if out["fail_slot"] is not None:
-        if fa is None:
-            raise _err("fail_at_s", "is required when fail_slot is set (seconds after t0)", fa)
-        out["fail_at_s"] = _num("fail_at_s", fa, lo=0.0)
-    else:
-        out["fail_at_s"] = None if fa is None else _num("fail_at_s", fa, lo=0.0)
-    out["seed"] = _int("seed", cfg.get("seed", 0), 0, 2 ** 63 - 1)
-    noise = _sub("noise", cfg.get("noise"), d["noise"], d["noise"])
-    for k, v in noise.items():
-        noise[k] = _num(f"noise.{k}", v, lo=0.0)
-    if noise["uwb_outlier_prob"] > 1:
-        raise _err("noise.uwb_outlier_prob", "must be in [0, 1]", noise["uwb_outlier_prob"])
-    if noise["uwb_outlier_high"] < noise["uwb_outlier_low"]:
-        raise _err("noise.uwb_outlier_high", "must be >= uwb_outlier_low", noise["uwb_outlier_high"])
-    for k in ("uwb_bias_sigma", "vio_bias"):
-        if noise[k] != 0:
-            raise _err(f"noise.{k}", "is not modelled by the SITL world (the closed-loop simulator has none): use 0",
-                       noise[k])
-    out["noise"] = noise
-    stereo = _sub("stereo", cfg.get("stereo"), d["stereo"], d["stereo"])
-    stereo["sigma0"] = _num("stereo.sigma0", stereo["sigma0"], lo=0.0)
-    stereo["k_range"] = _num("stereo.k_range", stereo["k_range"], lo=0.0)
-    stereo["fov"] = _num("stereo.fov", stereo["fov"], lo=0.0, lo_open=True, hi=2 * math.pi)
-    stereo["max_range"] = _num("stereo.max_range", stereo["max_range"], lo=0.0, lo_open=True)
-    out["stereo"] = stereo
-    path = _sub("path", cfg.get("path"), d["path"], d["path"])
-    wp = _table("path.waypoints", path["waypoints"], 2)
-    if wp.shape[0] < 2:
-        raise _err("path.waypoints", "needs at least 2 waypoints", path["waypoints"])
-    path["waypoints"] = wp.tolist()
-    for k in ("speed", "jitter", "kp", "kv"):
-        path[k] = _num(f"path.{k}", path[k], lo=0.0)
-    out["path"] = path
-    occ = _sub("occluders", cfg.get("occluders"), d["occluders"], d["occluders"])
-    occ["circles"] = _table("occluders.circles", occ["circles"], 3).tolist()
-    occ["boxes"] = _table("occluders.boxes", occ["boxes"], 5).tolist()
-    out["occluders"] = occ
-    out["init_radius"] = _num("init_radius", cfg.get("init_radius", d["init_radius"]), lo=0.0, lo_open=True)
-    out["altitude_m"] = _num("altitude_m", cfg.get("altitude_m", d["altitude_m"]))
-    host = cfg.get("host", d["host"])
-    if not isinstance(host, str) or not host:
-        raise _err("host", "must be a host name or address", host)
-    out["host"] = host
-    veh = _sub("vehicle", cfg.get("vehicle"), {}, VEHICLE_KEYS)
-    out["vehicle"] = {k: _num(f"vehicle.{k}", v, lo=0.0) for k, v in veh.items()}
-    met = _sub("metrics", cfg.get("metrics"), d["metrics"], METRIC_KEYS)
-    out["metrics"] = {k: _num(f"metrics.{k}", v, lo=0.0) for k, v in met.items()}
-    out["flush_every_s"] = _num("flush_every_s", cfg.get("flush_every_s", d["flush_every_s"]), lo=0.0, lo_open=True)
-    out["max_backlog_s"] = _num("max_backlog_s", cfg.get("max_backlog_s", d["max_backlog_s"]), lo=DT, lo_open=True)
-    plot = cfg.get("plot", d["plot"])
-    if not isinstance(plot, bool):
-        raise _err("plot", "must be true or false", plot)
-    out["plot"] = plot
-    return out
-
-
-# ---- the world's models ------------------------------------------------------------------
-
-def wrap(a):
-    """Wrap to (-pi, pi] (as :func:`circumnav_jax.sim.visibility.wrap_angle`)."""
-    return np.pi - np.mod(np.pi - a, 2.0 * np.pi)
-
-
-def _wrap_f(a: float) -> float:
-    return math.pi - (math.pi - a) % (2.0 * math.pi)
-
-
-class PathReference:
-    """:func:`circumnav_jax.sim.closed_loop.waypoint_reference` in plain Python floats (called at
-    200 Hz): position and velocity at arc length speed * t along the waypoints, clipped at the end."""
-
-    def __init__(self, waypoints, speed):
-        self.wp = [(float(x), float(y)) for x, y in np.asarray(waypoints, float).reshape(-1, 2)]
-        self.speed = float(speed)
-        self.seg = [(b[0] - a[0], b[1] - a[1]) for a, b in zip(self.wp[:-1], self.wp[1:])]
-        self.lens = [math.hypot(dx, dy) for dx, dy in self.seg]
-        self.cum = [0.0]
-        for length in self.lens:
-            self.cum.append(self.cum[-1] + length)
-
-    def __call__(self, t: float):
-        cum = self.cum
-        s = min(max(self.speed * t, 0.0), cum[-1])
-        idx = min(max(bisect.bisect_right(cum, s) - 1, 0), len(self.seg) - 1)
-        length = self.lens[idx]
-        dx, dy = (self.seg[idx][0] / length, self.seg[idx][1] / length) if length > 0 else (0.0, 0.0)
-        p = np.array([self.wp[idx][0] + (s - cum[idx]) * dx, self.wp[idx][1] + (s - cum[idx]) * dy])
-        moving = s < cum[-1] and self.speed > 0
-        v = np.array([self.speed * dx, self.speed * dy]) if moving else np.zeros(2)
-        return p, v
-
-
-def is_visible(px, py, psi, tx, ty, circles, boxes, fov, max_range) -> bool:
-    """:func:`circumnav_jax.sim.visibility.is_visible_xy` for one quadrotor in plain Python floats:
-    field of view about the yaw psi (ENU), range, and no occluder (circles (cx, cy, r), boxes
-    (cx, cy, half_length, half_width, angle)) on the segment to the target."""
-    rx, ry = tx - px, ty - py
-    if abs(_wrap_f(math.atan2(ry, rx) - psi)) > 0.5 * fov or math.hypot(rx, ry) > max_range:
-        return False
-    nn = max(rx * rx + ry * ry, 1e-300)
-    for cx, cy, r in circles:
-        t = min(max(((cx - px) * rx + (cy - py) * ry) / nn, 0.0), 1.0)
-        dx, dy = px + t * rx - cx, py + t * ry - cy
-        if dx * dx + dy * dy < r * r:
-            return False
-    for cx, cy, hl, hw, ang in boxes:
-        cs, sn = math.cos(ang), math.sin(ang)
-        pa = (cs * (px - cx) + sn * (py - cy), -sn * (px - cx) + cs * (py - cy))
-        pb = (cs * (tx - cx) + sn * (ty - cy), -sn * (tx - cx) + cs * (ty - cy))
-        t_enter, t_exit = 0.0, 1.0
-        for a_, b_, h in ((pa[0], pb[0], hl), (pa[1], pb[1], hw)):  # slab test per box axis
-            d = b_ - a_
-            if abs(d) > 1e-300:
-                t1, t2 = (-h - a_) / d, (h - a_) / d
-                t_enter, t_exit = max(t_enter, min(t1, t2)), min(t_exit, max(t1, t2))
-            elif abs(a_) >= h:
-                t_enter = math.inf
-        if t_enter < t_exit and hl > 0 and hw > 0:
-            return False
-    return True
-
-
-def initial_poses(n: int, target_start, radius: float = 3.0):
-    """The study's start: n agents on a half circle of ``radius`` about the target's start
-    (angles linspace(-pi/2, pi/2, n) + pi), yaw toward the target. ENU positions (n, 2), yaws (n,)."""
-    p0 = np.asarray(target_start, float)
-    ang = (np.linspace(-np.pi / 2, np.pi / 2, n) if n > 1 else np.zeros(1)) + np.pi
-    pos = p0 + radius * np.stack([np.cos(ang), np.sin(ang)], -1)
-    yaw = np.arctan2(p0[1] - pos[:, 1], p0[0] - pos[:, 0])
-    return pos, yaw
-
-
-def enu_to_ned_yaw(yaw_enu):
-    return wrap(np.pi / 2 - np.asarray(yaw_enu, float))
-
-
-class TargetWalker:
-    """The simulator's walking target in NumPy: tracks the path reference (at the start of each
-    step) with kp/kv and white acceleration jitter; still at its start before t0."""
-
-    def __init__(self, waypoints, speed=0.5, jitter=0.05, kp=1.0, kv=2.0, tau=0.0):
-        self.waypoints = np.asarray(waypoints, float)
-        self.speed, self.jitter, self.kp, self.kv = float(speed), float(jitter), float(kp), float(kv)
-        self._ref = PathReference(self.waypoints, self.speed)
-        self.start = self.reference(0.0)[0]
-        self.p = self.start.copy()
-        self.v = np.zeros(2)
-        self.started = False
-        if tau >= 0:  # a world started after t0: on the path already
-            self.p, self.v = (a.copy() for a in self.reference(tau))
-            self.started = True
-
-    def reference(self, tau):
-        return self._ref(tau)
-
-    def step(self, tau, h, w):
-        """Advance from tau to tau + h (tau < 0: held at the start); ``w`` (2,) standard normals."""
-        if tau < 0:
-            return
-        if not self.started:  # t0: the simulator's initial target state (p_ref(0), v_ref(0))
-            self.p, self.v = (a.copy() for a in self.reference(0.0))
-            self.started = True
-        (rx, ry), (rvx, rvy) = self.reference(tau)
-        px, py, vx, vy = float(self.p[0]), float(self.p[1]), float(self.v[0]), float(self.v[1])
-        j = self.jitter * math.sqrt(SIM_DT / h)
-        ux = self.kp * (rx - px) + self.kv * (rvx - vx) + j * float(w[0])
-        uy = self.kp * (ry - py) + self.kv * (rvy - vy) + j * float(w[1])
-        self.p = np.array([px + h * vx, py + h * vy])
-        self.v = np.array([vx + h * ux, vy + h * uy])
-
-    def begin(self):
-        """Called at tau = 0 before the first row: the target state the simulator starts from."""
-        if not self.started:
-            self.p, self.v = (a.copy() for a in self.reference(0.0))
-            self.started = True
-
-
-def _tuples(table, width):
-    if isinstance(table, list) and all(isinstance(r, tuple) for r in table):
-        return table
-    return [tuple(map(float, r)) for r in np.asarray(table, float).reshape(-1, width)]
-
-
-def stereo_detection(p_i, yaw_i, p_0, nz, stereo: dict, circles, boxes):
-    """(visible, q (2,), R_q upper triangle (3,)) as closed_loop's ``stereo`` (ENU, yaw in ENU)."""
-    p_i, p_0 = np.asarray(p_i, float), np.asarray(p_0, float)
-    circles, boxes = _tuples(circles, 3), _tuples(boxes, 5)
-    if not is_visible(float(p_i[0]), float(p_i[1]), float(yaw_i), float(p_0[0]), float(p_0[1]), circles, boxes,
-                      stereo["fov"], stereo["max_range"]):
-        return False, np.zeros(2), np.array([1.0, 0.0, 1.0])
-    rel = p_i - p_0
-    q = rel + (stereo["sigma0"] + stereo["k_range"] * float(rel @ rel)) * np.asarray(nz, float)
-    r = (stereo["sigma0"] + stereo["k_range"] * float(q @ q)) ** 2
-    return True, q, np.array([r, 0.0, r])
 
 
 def _import_onboard():
@@ -425,8 +127,8 @@ class _Rows:
 
 
 class World:
-    """The SITL world for a validated config (:func:`validate_config`). ``vehicle_factory``:
-    the TestVehicle class or a stand-in with its constructor and API (tests)."""
+    """The SITL world for a validated config (:func:`~circumnav_jax.sitl.config.validate_config`).
+    ``vehicle_factory``: the TestVehicle class or a stand-in with its constructor and API (tests)."""
 
     def __init__(self, cfg: dict, vehicle_factory=None):
         self.cfg = cfg
@@ -503,7 +205,7 @@ class World:
             p, u, y = v.truth
             pos[i] = (p[1], p[0])
             vel[i] = (u[1], u[0])
-            yaw[i] = wrap(np.pi / 2 - y)
+            yaw[i] = wrap_angle_np(np.pi / 2 - y)
         return pos, vel, yaw
 
     def _track_modes(self, tau):
@@ -742,185 +444,6 @@ def run_world(config: dict, stop: threading.Event | None = None, *, vehicle_fact
         return world.run(stop)
     finally:
         world.close()
-
-
-# ---- metrics (the circumnavigation study's definitions, on the truth log) ------------------
-
-def spacing_error_deg(rel, live):
-    """Per row, the largest |gap - 360/N_live| (deg) between angularly adjacent live agents about
-    the target; rel (T, N, 2) = p_i - p_0, live (T, N). As the study's ``_spacing_error_deg``."""
-    rel = np.asarray(rel, float)
-    live = np.asarray(live, bool)
-    ang = np.where(live, np.mod(np.arctan2(rel[..., 1], rel[..., 0]), 2 * np.pi), np.inf)
-    a = np.sort(ang, -1)
-    n = live.sum(-1, keepdims=True)
-    idx = np.arange(a.shape[-1])
-    nn = np.maximum(n, 1)
-    with np.errstate(invalid="ignore"):
-        nxt = np.where(idx + 1 < n, np.roll(a, -1, -1), a[..., :1] + 2 * np.pi)
-        gaps = np.where(idx < n, nxt - a, 2 * np.pi / nn)
-    return np.degrees(np.max(np.abs(gaps - 2 * np.pi / nn), -1))
-
-
-def _get(truth, key, default=None):
-    try:
-        return truth[key]
-    except (KeyError, IndexError):
-        return default
-
-
-def metric_series(truth, rho: float = 3.0) -> dict:
-    """Per row: t, radius error RMS over the live agents (m), spacing error (deg), live count."""
-    t = np.asarray(truth["t"], float)
-    pos = np.asarray(truth["pos"], float)
-    alive = np.asarray(truth["alive"], bool)
-    rel = pos - np.asarray(truth["target"], float)[:, None, :]
-    r_err = np.sqrt(np.sum(rel * rel, -1)) - rho
-    n = np.maximum(alive.sum(-1), 1)
-    return dict(t=t, radius_rms=np.sqrt(np.sum(np.where(alive, r_err ** 2, 0.0), -1) / n),
-                spacing=spacing_error_deg(rel, alive), n_live=alive.sum(-1), r_err=r_err)
-
-
-def _infer_fail(truth):
-    fa = _get(truth, "fail_at_s")
-    if fa is not None and np.isfinite(float(fa)):
-        return float(fa)
-    alive = np.asarray(truth["alive"], bool)
-    drop = alive[:-1] & ~alive[1:]
-    rows = np.nonzero(drop.any(-1))[0]
-    return float(np.asarray(truth["t"])[rows[0] + 1]) if rows.size else None
-
-
-def sitl_metrics(truth, rho: float = 3.0, settle_s: float = 15.0, fail_at_s: float | None = None,
-                 reform_tol_deg: float = 10.0, hold_s: float = 10.0) -> dict:
-    """The circumnavigation study's metrics on a truth log (t from t0, 10 Hz; ENU pos (T, N, 2),
-    alive (T, N), target (T, 2)), over the live agents:
-
-    radius_rms: RMS of ||p_i - p_0|| - rho over rows t >= settle_s; radius_max_abs likewise;
-    spacing_err_deg: mean of the per-row spacing error over the steady rows (t >= settle_s,
-      excluding [fail_at, fail_at + settle_s));
-    spacing_tail_max_deg: its maximum over the last hold_s seconds (t > t_end - hold_s);
-    reform_seconds: after the failure, the time until the spacing error stays below
-      reform_tol_deg for hold_s (the start of the first run of round(hold_s / dt) rows below it
-      that begins after the failure, minus fail_at; without a failure the same from the log's
-      start: the formation time); inf if never;
-    min_sep (also as min_separation, the study's name): the smallest live-pair distance over
-      all rows; target_path_length (m).
-    ``fail_at_s`` None: the log's ``fail_at_s`` if finite, else the first row an agent stops
-    being alive, else no failure."""
-    t = np.asarray(truth["t"], float)
-    pos = np.asarray(truth["pos"], float)
-    alive = np.asarray(truth["alive"], bool)
-    target = np.asarray(truth["target"], float)
-    if t.size == 0:
-        raise ValueError("empty truth log")
-    if fail_at_s is None:
-        fail_at_s = _infer_fail(truth)
-    s = metric_series(truth, rho)
-    spacing, r_err = s["spacing"], s["r_err"]
-    after = t >= settle_s - 1e-9
-    w = alive & after[:, None]
-    nw = int(w.sum())
-    radius_rms = float(np.sqrt(np.sum(np.where(w, r_err ** 2, 0.0)) / nw)) if nw else float("nan")
-    radius_max = float(np.max(np.abs(r_err[w]))) if nw else float("nan")
-    has_fail = fail_at_s is not None
-    steady = after.copy()
-    if has_fail:
-        steady &= ~((t >= fail_at_s - 1e-9) & (t < fail_at_s + settle_s - 1e-9))
-    spacing_mean = float(np.mean(spacing[steady])) if steady.any() else float("nan")
-    tail = t > t[-1] - hold_s + 1e-9
-    tail_max = float(np.max(spacing[tail])) if tail.any() else float("nan")
-    dt = float(np.median(np.diff(t))) if t.size > 1 else 0.1
-    hold_n = max(1, int(round(hold_s / dt)))
-    ok = spacing < reform_tol_deg
-    reform = float("inf")
-    run = 0
-    for k in range(t.size):
-        run = run + 1 if ok[k] else 0
-        if run >= hold_n:
-            t_start = t[k - hold_n + 1]
-            if (has_fail and t_start > fail_at_s + 1e-9) or (not has_fail and t_start >= t[0]):
-                reform = float(t_start - (fail_at_s if has_fail else t[0]))
-                break
-    dp = pos[:, :, None, :] - pos[:, None, :, :]
-    dist = np.sqrt(np.sum(dp * dp, -1))
-    n = pos.shape[1]
-    pair = alive[:, :, None] & alive[:, None, :] & ~np.eye(n, dtype=bool)
-    min_sep = float(np.min(dist[pair])) if pair.any() else float("inf")
-    seg = np.diff(target, axis=0)
-    return dict(
-        radius_rms=radius_rms, radius_max_abs=radius_max, spacing_err_deg=spacing_mean,
-        spacing_tail_max_deg=tail_max, reform_seconds=reform, min_sep=min_sep, min_separation=min_sep,
-        target_path_length=float(np.sum(np.sqrt(np.sum(seg * seg, -1)))),
-        fail_at_s=fail_at_s, n_live_final=int(alive[-1].sum()), rows=int(t.size), duration_s=float(t[-1] - t[0]),
-        settings=dict(rho=rho, settle_s=settle_s, reform_tol_deg=reform_tol_deg, hold_s=hold_s),
-    )
-
-
-def plot_sitl(truth, metrics: dict, path_png: str) -> str:
-    """Trajectories (ENU xy) with the target path, the occluders and the failure point; radius
-    error and spacing error against time with their bounds. Writes ``path_png`` (Agg)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    st = metrics.get("settings", {})
-    rho = float(st.get("rho", _get(truth, "rho", 3.0)))
-    settle = float(st.get("settle_s", 15.0))
-    tol = float(st.get("reform_tol_deg", 10.0))
-    s = metric_series(truth, rho)
-    t, pos, alive = s["t"], np.asarray(truth["pos"], float), np.asarray(truth["alive"], bool)
-    target = np.asarray(truth["target"], float)
-    fail_at = metrics.get("fail_at_s")
-    fig = plt.figure(figsize=(13, 6.5))
-    gs = fig.add_gridspec(2, 2, width_ratios=(1.25, 1))
-    ax = fig.add_subplot(gs[:, 0])
-    wp = _get(truth, "waypoints")
-    if wp is not None and len(wp):
-        wp = np.asarray(wp)
-        ax.plot(wp[:, 0], wp[:, 1], ":", color="0.6", lw=1, label="path")
-    for c in np.asarray(_get(truth, "occluder_circles", np.zeros((0, 3)))).reshape(-1, 3):
-        ax.add_patch(plt.Circle((c[0], c[1]), c[2], color="0.75"))
-    ax.plot(target[:, 0], target[:, 1], "k-", lw=2, label="target")
-    for i in range(pos.shape[1]):
-        live = alive[:, i]
-        line, = ax.plot(np.where(live, pos[:, i, 0], np.nan), np.where(live, pos[:, i, 1], np.nan), lw=1,
-                        label=f"agent {i}")
-        ax.plot(pos[0, i, 0], pos[0, i, 1], "o", color=line.get_color(), ms=4)
-        dead = np.nonzero(~live)[0]
-        if dead.size:
-            k = max(dead[0] - 1, 0)
-            ax.plot(pos[k, i, 0], pos[k, i, 1], "X", color="red", ms=11, label=f"agent {i} fails")
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("x east (m)")
-    ax.set_ylabel("y north (m)")
-    ax.set_title("SITL world: ENU trajectories")
-    ax.legend(fontsize=7, loc="best")
-    ax1 = fig.add_subplot(gs[0, 1])
-    ax1.plot(t, s["radius_rms"], lw=1)
-    ax1.axhline(0.35, color="r", ls="--", lw=1, label="0.35 m (study's success bound)")
-    ax1.set_ylabel("radius error RMS (m)")
-    ax1.set_title(f"radius RMS {metrics.get('radius_rms', float('nan')):.3f} m after {settle:g} s")
-    ax2 = fig.add_subplot(gs[1, 1], sharex=ax1)
-    ax2.plot(t, s["spacing"], lw=1)
-    ax2.axhline(tol, color="r", ls="--", lw=1, label=f"{tol:g} deg")
-    ax2.set_ylabel("spacing error (deg)")
-    ax2.set_xlabel("t since t0 (s)")
-    ax2.set_title(f"spacing {metrics.get('spacing_err_deg', float('nan')):.1f} deg, "
-                  f"re-formed in {metrics.get('reform_seconds', float('nan')):.1f} s")
-    for a in (ax1, ax2):
-        a.axvspan(t[0], settle, color="0.92", label="settling")
-        if fail_at is not None:
-            a.axvline(fail_at, color="k", ls=":", lw=1, label="failure")
-            a.axvspan(fail_at, fail_at + settle, color="0.95")
-        a.legend(fontsize=7, loc="upper right")
-        a.grid(alpha=0.3)
-    fig.tight_layout()
-    os.makedirs(os.path.dirname(os.path.abspath(path_png)), exist_ok=True)
-    fig.savefig(path_png, dpi=110)
-    plt.close(fig)
-    return path_png
 
 
 # ---- command line ------------------------------------------------------------------------

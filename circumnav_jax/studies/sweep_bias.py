@@ -18,6 +18,7 @@ import time
 import numpy as np
 
 from circumnav_jax.experiment import metrics, sweep
+from circumnav_jax.studies.output import write_results
 
 __all__ = ["run"]
 
@@ -54,13 +55,12 @@ def run(out_dir: str, a_values=None, vio_values=None, trials: int = 100, seed: i
         "store": store, "sweep": r, "figures": files, "seconds": time.perf_counter() - t0,
     }
     _report(out_dir, summary, a_values, vio_values, methods, rmse, rad_m, rad_lo, rad_hi)
-    with open(os.path.join(out_dir, "results.json"), "w") as f:
-        json.dump(summary, f, indent=2)
+    write_results(out_dir, summary)
     return summary
 
 
 def _figures(out_dir, a, vio, methods, rmse, rmse_lo, rmse_hi, rad, rad_lo, rad_hi):
-    from circumnav_jax.studies.plotting import pyplot
+    from circumnav_jax.studies.output import pyplot
 
     plt = pyplot()
     files = []

@@ -22,7 +22,8 @@ import time
 import numpy as np
 
 from circumnav_jax.experiment import sweep
-from circumnav_jax.studies.plotting import pyplot, save
+from circumnav_jax.studies.output import pyplot, save
+from circumnav_jax.studies.output import write_results
 
 __all__ = ["run", "EPSILON", "FRACTION", "LABELS"]
 
@@ -82,8 +83,7 @@ def run(out_dir: str, eps_values=None, frac_values=None, trials: int = 100, seed
         "store": store, "sweep": r, "figures": files, "seconds": time.perf_counter() - t0,
     }
     _report(out_dir, summary, eps, frac, methods, rmse, lo, hi, share[ie], ie)
-    with open(os.path.join(out_dir, "results.json"), "w") as f:
-        json.dump(summary, f, indent=2, default=float)
+    write_results(out_dir, summary, default=float)
     return summary
 
 

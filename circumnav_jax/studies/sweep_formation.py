@@ -27,7 +27,8 @@ import time
 import numpy as np
 
 from circumnav_jax.experiment import metrics, sweep
-from circumnav_jax.studies.plotting import pyplot, save
+from circumnav_jax.studies.output import pyplot, save
+from circumnav_jax.studies.output import write_results
 
 __all__ = ["run", "GRIDS"]
 
@@ -84,8 +85,7 @@ def run(out_dir: str, grids: dict | None = None, trials: int = 32, seed: int = 0
     summary = {"study": "sweep-formation", "trials": trials, "seed": seed, "target_filter": "ci_dkf",
                "grids": results, "sweeps": sweeps, "figures": files, "seconds": time.perf_counter() - t0}
     _report(out_dir, summary)
-    with open(os.path.join(out_dir, "results.json"), "w") as f:
-        json.dump(summary, f, indent=2, default=float)
+    write_results(out_dir, summary, default=float)
     return summary
 
 

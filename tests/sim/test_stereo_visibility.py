@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from circumnav_jax.numerics.angles import wrap_angle
 from circumnav_jax.estimation import stereo
 from circumnav_jax.sim import visibility as vis
 
@@ -72,7 +73,7 @@ def test_visibility_jits_and_vmaps_over_quadrotors():
 
 @pytest.mark.parametrize("a", [0.0, np.pi, -np.pi, 3 * np.pi, -2.5 * np.pi, 7.0])
 def test_wrap_angle(a):
-    w = float(vis.wrap_angle(jnp.asarray(a)))
+    w = float(wrap_angle(jnp.asarray(a)))
     assert -np.pi < w <= np.pi and np.isclose(np.cos(w), np.cos(a)) and np.isclose(np.sin(w), np.sin(a))
 
 

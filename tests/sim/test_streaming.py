@@ -13,6 +13,7 @@ from circumnav_jax.numerics import vecmath
 from circumnav_jax.experiment.montecarlo import trial_keys
 from circumnav_jax.sim.scenario import Scenario, default_params
 from circumnav_jax.studies import circumnavigation as cn
+from circumnav_jax.studies.circumnavigation import per_trial as cn_trial
 
 
 def test_threefry_matches_jax_primitive_bit_for_bit():
@@ -137,7 +138,7 @@ def _reference_metrics(rec, c, sc):
     xq, xt = np.asarray(rec.x_quads), np.asarray(rec.x_target)
     rel = xq[..., :2] - xt[:, None, :2]
     r_err = np.sqrt(np.sum(rel * rel, -1)) - float(c.control.rho)
-    spacing = np.asarray(jax.vmap(cn._spacing_error_deg)(jnp.asarray(rel), jnp.asarray(live)))
+    spacing = np.asarray(jax.vmap(cn_trial._spacing_error_deg)(jnp.asarray(rel), jnp.asarray(live)))
     fail = np.asarray(c.fail_time)
     t_fail = np.min(np.where(fail > 0, fail, np.inf))
     t0 = t_fail if np.isfinite(t_fail) else 0.0

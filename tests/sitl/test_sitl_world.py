@@ -1,5 +1,5 @@
-"""Tests of the SITL world (circumnav_jax/sitl/world.py) and the sensor-feed format
-(onboard/circumnav_onboard/feed.py)."""
+"""Tests of the SITL world (circumnav_jax/sitl/world.py, config.py, world_models.py, scoring.py) and
+the sensor-feed format (onboard/circumnav_onboard/feed.py)."""
 
 import json
 import math
@@ -18,7 +18,10 @@ import pytest  # noqa: E402
 
 from circumnav_onboard import feed as F  # noqa: E402
 from circumnav_jax.reference import numpy_loop as npl  # noqa: E402
+from circumnav_jax.sitl import config as C  # noqa: E402
+from circumnav_jax.sitl import scoring as S  # noqa: E402
 from circumnav_jax.sitl import world as W  # noqa: E402
+from circumnav_jax.sitl import world_models as M  # noqa: E402
 
 # -- the feed format -------------------------------------------------------------------------
 
@@ -122,7 +125,7 @@ def test_numpy_models_match_the_simulator():
     from circumnav_jax.studies import circumnavigation as study
 
     path = closed_loop.TargetPath(waypoints=jnp.asarray(study.WAYPOINTS), speed=0.5)
-    walker = W.TargetWalker(study.WAYPOINTS, 0.5)
+    walker = M.TargetWalker(study.WAYPOINTS, 0.5)
     for t in (0.0, 3.3, 35.0, 70.1, 200.0):
         p, v = closed_loop.waypoint_reference(jnp.asarray(t), path)
         pn, vn = walker.reference(t)
@@ -142,7 +145,7 @@ def test_numpy_models_match_the_simulator():
     ref = np.asarray(visibility.is_visible_xy(jnp.asarray(pts[:, 0]), jnp.asarray(pts[:, 1]), jnp.asarray(yaw),
                                               jnp.asarray(tgt[:, 0]), jnp.asarray(tgt[:, 1]), occ, fov, mr))
     st = dict(sigma0=0.05, k_range=0.01, fov=fov, max_range=mr)
-    mine = np.array([W.stereo_detection(pts[k], yaw[k], tgt[k], np.zeros(2), st, np.asarray(occ.circles),
+    mine = np.array([M.stereo_detection(pts[k], yaw[k], tgt[k], np.zeros(2), st, np.asarray(occ.circles),
                                         np.asarray(occ.boxes))[0] for k in range(K)])
     assert 100 < ref.sum() < K - 100 and list(ref[:4]) == [False, True, False, False]
     np.testing.assert_array_equal(mine, ref)
@@ -152,17 +155,17 @@ def test_numpy_models_match_the_simulator():
                                                visibility.no_occluders(), fov, mr))
     assert (free & ~ref).sum() > 30
     # noise model: sigma0 + k range^2 per axis, R_q from the measured q
-    vis, q, rq = W.stereo_detection([3.0, 0.0], np.pi, [0.0, 0.0], [1.0, -1.0], st, np.zeros((0, 3)), np.zeros((0, 5)))
+    vis, q, rq = M.stereo_detection([3.0, 0.0], np.pi, [0.0, 0.0], [1.0, -1.0], st, np.zeros((0, 3)), np.zeros((0, 5)))
     s = 0.05 + 0.01 * 9.0
     assert vis and np.allclose(q, [3.0 + s, -s]) and np.allclose(rq, [(0.05 + 0.01 * q @ q) ** 2, 0.0,
                                                                           (0.05 + 0.01 * q @ q) ** 2])
 
 
 def test_initial_poses_as_the_study():
-    pos, yaw = W.initial_poses(3, [25.0, 0.0], 3.0)
+    pos, yaw = M.initial_poses(3, [25.0, 0.0], 3.0)
     np.testing.assert_allclose(pos, [[25.0, 3.0], [22.0, 0.0], [25.0, -3.0]], atol=1e-12)
     np.testing.assert_allclose(yaw, [-np.pi / 2, 0.0, np.pi / 2], atol=1e-12)
-    assert np.isclose(W.enu_to_ned_yaw(0.0), np.pi / 2)  # east is yaw_ned = 90 deg
+    assert np.isclose(M.enu_to_ned_yaw(0.0), np.pi / 2)  # east is yaw_ned = 90 deg
 
 
 def test_target_walker_diffusion_matches_the_simulator():
@@ -171,16 +174,16 @@ def test_target_walker_diffusion_matches_the_simulator():
     rng = np.random.default_rng(2)
     vs = []
     for _ in range(400):
-        w = W.TargetWalker([[0.0, 0.0], [1.0, 0.0]], speed=0.0, jitter=0.5, kp=0.0, kv=0.0, tau=0.0)
+        w = M.TargetWalker([[0.0, 0.0], [1.0, 0.0]], speed=0.0, jitter=0.5, kp=0.0, kv=0.0, tau=0.0)
         for k in range(20):
-            w.step(k * W.DT, W.DT, rng.standard_normal(2))
+            w.step(k * C.DT, C.DT, rng.standard_normal(2))
         vs.append(w.v)
     assert np.std(vs) == pytest.approx(0.1 * 0.5, rel=0.1)
 
 
 def test_config_validation_names_the_key(tmp_path):
     base = dict(n_agents=2, t0=time.time(), duration_s=1.0, mav_ports=[1, 2], feed_ports=[3, 4], out_dir=str(tmp_path))
-    cfg = W.validate_config(base)
+    cfg = C.validate_config(base)
     assert cfg["noise"]["uwb_sigma"] == 0.10 and cfg["stereo"]["max_range"] == 8.0 and cfg["fail_slot"] is None
     assert cfg["path"]["speed"] == 0.5 and len(cfg["occluders"]["circles"]) == 4
     json.dumps(cfg)
@@ -191,9 +194,9 @@ def test_config_validation_names_the_key(tmp_path):
                      (dict(duration_s="x"), "duration_s"), (dict(feed_ports=[1, 2]), "feed_ports"),
                      (dict(colour=1), "colour"), (dict(vehicle=dict(mass=1)), "vehicle")):
         with pytest.raises(ValueError, match=key):
-            W.validate_config({**base, **bad})
+            C.validate_config({**base, **bad})
     with pytest.raises(ValueError, match="out_dir"):
-        W.validate_config({k: v for k, v in base.items() if k != "out_dir"})
+        C.validate_config({k: v for k, v in base.items() if k != "out_dir"})
 
 
 # -- metrics on synthetic truth ----------------------------------------------------------------
@@ -212,7 +215,7 @@ def synthetic_truth(angles_deg, radius=3.0, T=800, dt=0.1, alive=None):
 def test_metrics_perfect_formation():
     T = 800
     rot = 12.0 * np.arange(T)[:, None] * 0.1  # rotating at 12 deg/s (30 s a revolution)
-    m = W.sitl_metrics(synthetic_truth(rot + np.array([0.0, 120.0, 240.0])))
+    m = S.sitl_metrics(synthetic_truth(rot + np.array([0.0, 120.0, 240.0])))
     assert m["radius_rms"] < 1e-9 and m["spacing_err_deg"] < 1e-9 and m["spacing_tail_max_deg"] < 1e-9
     assert m["reform_seconds"] == 0.0 and m["fail_at_s"] is None
     assert m["min_sep"] == m["min_separation"] == pytest.approx(3.0 * math.sqrt(3.0))
@@ -222,14 +225,14 @@ def test_metrics_perfect_formation():
 def test_metrics_radius_offset_and_spacing():
     T = 400
     ang = np.broadcast_to(np.array([0.0, 131.0, 240.0]), (T, 3))  # gaps 131, 109, 120: error 11
-    m = W.sitl_metrics(synthetic_truth(ang, radius=np.array([3.2, 3.2, 2.8]), T=T))
+    m = S.sitl_metrics(synthetic_truth(ang, radius=np.array([3.2, 3.2, 2.8]), T=T))
     assert m["radius_rms"] == pytest.approx(0.2) and m["radius_max_abs"] == pytest.approx(0.2)
     assert m["spacing_err_deg"] == pytest.approx(11.0) and m["spacing_tail_max_deg"] == pytest.approx(11.0)
     assert m["reform_seconds"] == math.inf  # never below 10 deg
-    assert W.sitl_metrics(synthetic_truth(ang, T=T), reform_tol_deg=12.0)["reform_seconds"] == 0.0
+    assert S.sitl_metrics(synthetic_truth(ang, T=T), reform_tol_deg=12.0)["reform_seconds"] == 0.0
     # the radius RMS counts rows from settle_s on only
     r = np.where(np.arange(T)[:, None] < 150, 5.0, 3.1) * np.ones((T, 3))
-    m = W.sitl_metrics(synthetic_truth(ang, radius=r, T=T), settle_s=15.0)
+    m = S.sitl_metrics(synthetic_truth(ang, radius=r, T=T), settle_s=15.0)
     assert m["radius_rms"] == pytest.approx(0.1)
 
 
@@ -244,20 +247,20 @@ def test_metrics_failure_and_reform():
     alive[k_fail:, 1] = False
     truth = synthetic_truth(ang, alive=alive, T=T)
     t_fail = truth["t"][k_fail]
-    m = W.sitl_metrics(truth, fail_at_s=t_fail)
+    m = S.sitl_metrics(truth, fail_at_s=t_fail)
     assert m["reform_seconds"] == pytest.approx(7.0, abs=1e-9)
     assert m["spacing_err_deg"] == pytest.approx(0.0, abs=1e-9)  # [40, 55) excluded, 0 elsewhere
     assert m["spacing_tail_max_deg"] == pytest.approx(0.0, abs=1e-9) and m["n_live_final"] == 2
-    assert W.sitl_metrics(truth)["reform_seconds"] == pytest.approx(7.0, abs=1e-9)  # failure inferred from alive
+    assert S.sitl_metrics(truth)["reform_seconds"] == pytest.approx(7.0, abs=1e-9)  # failure inferred from alive
     # the failed agent leaves the separation: it sits on agent 0 after failing
     truth["pos"][k_fail:, 1] = truth["pos"][k_fail:, 0]
-    assert W.sitl_metrics(truth)["min_sep"] > 4.0
+    assert S.sitl_metrics(truth)["min_sep"] > 4.0
     # re-forming that does not hold for hold_s does not count
     truth2 = synthetic_truth(ang.copy(), alive=alive, T=T)
     truth2_pos = truth2["pos"]
     k_bad = k_ok + 50
     truth2_pos[k_bad, 2] = truth2["target"][k_bad] + 3.0 * np.array([np.cos(2.5), np.sin(2.5)])
-    m2 = W.sitl_metrics(truth2, fail_at_s=t_fail)
+    m2 = S.sitl_metrics(truth2, fail_at_s=t_fail)
     assert m2["reform_seconds"] == pytest.approx(7.0 + 5.1, abs=1e-9)
 
 
@@ -267,8 +270,8 @@ def test_plot_sitl(tmp_path):
     alive = np.ones((T, 3), bool)
     alive[200:, 2] = False
     truth = synthetic_truth(ang, alive=alive, T=T)
-    m = W.sitl_metrics(truth)
-    out = W.plot_sitl(truth, m, str(tmp_path / "w.png"))
+    m = S.sitl_metrics(truth)
+    out = S.plot_sitl(truth, m, str(tmp_path / "w.png"))
     assert os.path.getsize(out) > 10_000
 
 
@@ -318,7 +321,7 @@ def short_run(tmp_path_factory):
         s.setblocking(False)
         mav_socks.append(s)
     rxs = [F.FeedReceiver(("127.0.0.1", port), own_id=i, rcvbuf=1 << 20) for i, port in enumerate(p[2:])]
-    W.default_config()  # the study's defaults import JAX (seconds): not inside the timed run
+    C.default_config()  # the study's defaults import JAX (seconds): not inside the timed run
     t0 = time.time() + 0.3
     cfg = dict(n_agents=2, t0=t0, duration_s=2.6, fail_slot=1, fail_at_s=1.6, seed=3, mav_ports=p[:2],
                feed_ports=p[2:], out_dir=str(out), path=dict(speed=0.0, jitter=0.0), occluders=dict(circles=[]))

@@ -11,7 +11,9 @@ from circumnav_jax.sim import open_loop as ols
 from circumnav_jax.sim import visibility
 from circumnav_jax.experiment.montecarlo import run_trials
 from circumnav_jax.sim.scenario import Scenario, default_params
+from circumnav_jax.sim.open_loop import default_open_loop_params
 from circumnav_jax.studies import dkf_occlusion as study
+from circumnav_jax.studies.dkf_occlusion import study as dk_run
 
 SC = study.default_scenario()
 PARAMS = default_params()
@@ -32,7 +34,7 @@ def test_the_box_hides_the_target_from_one_quadrotor_at_a_time(still_trial):
     vis = np.asarray(still_trial.visible)
     assert not np.any(~vis[:, 0] & ~vis[:, 1])  # never both hidden
     t = (np.arange(vis.shape[0]) + 1) * SC.dt
-    centres = study.occlusion_centres(study.default_open_loop_params().phase0, 30.0, 0.0, 120.0)
+    centres = study.occlusion_centres(default_open_loop_params().phase0, 30.0, 0.0, 120.0)
     for i in range(2):
         iv = _intervals(~vis[:, i])
         assert len(iv) == 4, iv  # one occlusion a revolution (120 s, starting visible)
@@ -147,7 +149,7 @@ def test_with_every_quadrotor_seeing_the_dkf_is_within_a_measured_factor_of_the_
     it, see the study's report)."""
     sc = Scenario(n_agents=2, n_steps=600, dt=0.1, burn_in_s=30.0, record_every=2)
     ol = study.variant_params("still", sc, PARAMS)._replace(occluders=visibility.no_occluders())
-    s = study._variant_summary(_run(ol, 8, 5, sc), 8, 2)
+    s = dk_run._variant_summary(_run(ol, 8, 5, sc), 8, 2)
     assert s["occluded_share"] == 0.0 and s["indirect_share"] == 0.0
     c = s["rmse_visible"]["centralized_kf"]
     ratio = {m: s["rmse_visible"][m] / c for m in study.METHODS}

@@ -6,8 +6,8 @@ import os
 
 import numpy as np
 
-from circumnav_jax.studies.plotting import pyplot, save
-from circumnav_jax.studies.circumnavigation import N_SLOTS, OCCLUDERS, REFORM_TOL_DEG, STEADY_S, T_FAIL, WAYPOINTS
+from circumnav_jax.studies.output import pyplot, save
+from circumnav_jax.studies.circumnavigation.setup import N_SLOTS, OCCLUDERS, REFORM_TOL_DEG, STEADY_S, T_FAIL, WAYPOINTS
 
 COLORS = ["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink", "tab:gray"]
 

@@ -6,8 +6,8 @@ import os
 
 import numpy as np
 
-from circumnav_jax.studies.plotting import pyplot, save
-from circumnav_jax.studies.dkf_occlusion import ALL, LABELS, METHODS, SINCE_BIN_S, SINCE_BINS, VARIANTS
+from circumnav_jax.studies.output import pyplot, save
+from circumnav_jax.studies.dkf_occlusion.setup import ALL, LABELS, METHODS, SINCE_BIN_S, SINCE_BINS, VARIANTS
 
 COLORS = {"event_dkf": "tab:blue", "always_fuse_dkf": "tab:purple", "ci_dkf": "tab:green",
           "local_kf": "tab:red", "centralized_kf": "k", "event_dkf_true_rel": "tab:cyan",

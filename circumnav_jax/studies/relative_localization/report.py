@@ -7,8 +7,8 @@ import os
 import numpy as np
 
 from circumnav_jax.experiment import metrics
-from circumnav_jax.studies.plotting import pyplot, save
-from circumnav_jax.studies.relative_localization import HYPOTHESIS_SHORT, LABELS, METHODS, PAPER_RMSE, SENSITIVITY
+from circumnav_jax.studies.output import pyplot, save
+from circumnav_jax.studies.relative_localization.setup import HYPOTHESIS_SHORT, LABELS, METHODS, PAPER_RMSE, SENSITIVITY
 
 COLORS = {"rls": "tab:orange", "kf": "tab:blue", "modified_kf": "tab:green", "bias_compensated_kf": "tab:red"}
 

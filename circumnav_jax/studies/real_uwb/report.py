@@ -6,8 +6,8 @@ import os
 
 import numpy as np
 
-from circumnav_jax.studies.plotting import pyplot, save
-from circumnav_jax.studies.real_uwb import LABELS, METHODS
+from circumnav_jax.studies.output import pyplot, save
+from circumnav_jax.studies.real_uwb.setup import LABELS, METHODS
 
 COLORS = {"rls": "tab:orange", "kf": "tab:blue", "modified_kf": "tab:green", "bias_compensated_kf": "tab:red"}
 SHORT = {"rls": "RLS", "kf": "KF", "modified_kf": "mod. KF", "bias_compensated_kf": "bias-comp. KF"}
