@@ -27,7 +27,6 @@ import datetime
 import hashlib
 import json
 import os
-import subprocess
 
 import jax
 import numpy as np
@@ -35,7 +34,8 @@ import numpy as np
 from circumnav_jax import __version__
 from circumnav_jax.agent import functions as agent_step
 from circumnav_jax.estimation import event_triggered_dkf, relative_kf, stereo
-from circumnav_jax.agent.functions import DTYPES, pack, packing, unpack
+from circumnav_jax.agent.packing import DTYPES, pack, packing, unpack
+from circumnav_jax.numerics.provenance import git_commit
 from circumnav_jax.sim.closed_loop import ClosedLoopParams, default_closed_loop_params
 from circumnav_jax.sim.scenario import Params, default_params
 
@@ -61,15 +61,6 @@ def param_table(params: Params, cl: ClosedLoopParams) -> dict:
 
 def _sha256(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
-
-
-def _git_commit() -> str | None:
-    try:
-        here = os.path.dirname(os.path.abspath(__file__))
-        r = subprocess.run(["git", "-C", here, "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5)
-        return r.stdout.strip() or None if r.returncode == 0 else None
-    except (OSError, subprocess.SubprocessError):
-        return None
 
 
 def export_agent(out_dir: str, n_agents: int, params: Params | None = None, cl: ClosedLoopParams | None = None, *,
@@ -136,7 +127,7 @@ def export_agent(out_dir: str, n_agents: int, params: Params | None = None, cl: 
         "uwb_reset_after": uwb_reset_after, "neighbour_timeout_s": float(np.asarray(cl.comm.timeout_s)),
         "rel_filter": rel_filter, "target_filter": target_filter,
         "x64": True, "platforms": ["cpu"], "jax_version": jax.__version__,
-        "circumnav_jax_version": __version__, "git_commit": _git_commit(),
+        "circumnav_jax_version": __version__, "git_commit": git_commit(),
         "param_hash": _sha256(p_text.encode()), "params": table,
         "tuned": None if tuned is None else {"path": tuned_path, "values": tuned.get("values"),
                                               "sha256": _sha256(json.dumps(tuned, sort_keys=True).encode())},

@@ -26,12 +26,12 @@ from __future__ import annotations
 from typing import Callable, NamedTuple
 
 import jax.numpy as jnp
+import numpy as np
 
 from circumnav_jax.numerics import adjoint, smallmat as sm
-from circumnav_jax.sim.scenario import RelFilterParams
 
 __all__ = [
-    "RelInputs", "RelState", "RelInfo", "RelativeFilter",
+    "RelFilterParams", "RelInputs", "RelState", "RelInfo", "RelativeFilter",
     "STATUS_OK", "STATUS_NO_PREVIOUS_RANGE", "STATUS_NONFINITE_INPUT",
     "classical_kf", "modified_kf", "bias_compensated_kf",
     "FlatOps", "flatten_state", "unflatten_state", "flatten_inputs",
@@ -43,6 +43,27 @@ STATUS_NO_PREVIOUS_RANGE = 1
 """No finite d_{k-1} yet (first step or after a lost range): prediction only."""
 STATUS_NONFINITE_INPUT = 2
 """A non-finite range, displacement or u this step: prediction only (u -> 0 if it was u)."""
+
+
+class RelFilterParams(NamedTuple):
+    """What the relative-localization filters assume (paper Sec. V-A).
+
+    q: diagonal of Q_ij (4,), process noise of x_ij = [p_ij, v_ij].
+    sigma_star: diagonal of Sigma*_ij (3,), noise of z = [y, xi].
+    sigma_delta: diagonal of Sigma_ij,delta (2,), relative-displacement noise.
+    a: tanh rate of the modified KF weighting tanh(a k), in (0, 1).
+    p0: initial covariance P_0 = p0 * I (xhat_0 = 0 as in the paper).
+    rls_lambda: forgetting factor of the RLS baseline, in (0, 1].
+    rls_p0: initial RLS covariance rls_p0 * I.
+    """
+
+    q: np.ndarray = np.full(4, 2e-4)
+    sigma_star: np.ndarray = np.array([0.025, 0.002, 0.002])
+    sigma_delta: np.ndarray = np.array([0.002, 0.002])
+    a: float | np.ndarray = 0.05
+    p0: float | np.ndarray = 1.0
+    rls_lambda: float | np.ndarray = 0.99
+    rls_p0: float | np.ndarray = 100.0
 
 
 class RelInputs(NamedTuple):

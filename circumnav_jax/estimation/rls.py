@@ -25,7 +25,7 @@ import jax.numpy as jnp
 from circumnav_jax.estimation.relative_kf import (
     STATUS_NO_PREVIOUS_RANGE, STATUS_NONFINITE_INPUT, STATUS_OK, RelativeFilter, RelInfo, RelInputs,
 )
-from circumnav_jax.sim.scenario import RelFilterParams
+from circumnav_jax.estimation.relative_kf import RelFilterParams
 
 __all__ = ["RlsState", "rls"]
 

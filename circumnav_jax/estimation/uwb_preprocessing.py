@@ -20,10 +20,17 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from circumnav_jax.sim.scenario import UwbParams
 
-__all__ = ["UwbState", "UwbInfo", "init", "sample_step", "filter_period"]
+__all__ = ["UwbParams", "UwbState", "UwbInfo", "init", "sample_step", "filter_period"]
+
+
+class UwbParams(NamedTuple):
+    """Algorithm 1 parameters: sigma*_uwb (gate is 3 sigma) and the EWM weight beta."""
+
+    sigma_star: float | np.ndarray = 0.10
+    beta: float | np.ndarray = 0.9
 
 
 class UwbState(NamedTuple):

@@ -30,20 +30,22 @@ import jax.numpy as jnp
 import numpy as np
 from jax.ad_checkpoint import checkpoint_name
 
-from circumnav_jax.numerics import adjoint, random_streams as rs
-from circumnav_jax.control import formation_control as fc
+from circumnav_jax.agent.messages import AgentState, Inbox, Message, OwnMeasurements
+from circumnav_jax.agent.phases import agent_predict, agent_update
+from circumnav_jax.control.params import ControlParams
 from circumnav_jax.estimation import uwb_preprocessing
-from circumnav_jax.sim import visibility
-from circumnav_jax.estimation.event_triggered_dkf import DkfParams, FlatNeighbours, TargetFilter, ci_dkf
-from circumnav_jax.numerics.angles import wrap_angle
-from circumnav_jax.sim.open_loop import StereoParams, link_table, neighbour_table
+from circumnav_jax.estimation.event_triggered_dkf import DkfParams, TargetFilter, ci_dkf
 from circumnav_jax.estimation.relative_kf import RelativeFilter, modified_kf
+from circumnav_jax.numerics import adjoint
+from circumnav_jax.numerics import random_streams as rs
+from circumnav_jax.numerics.angles import wrap_angle
+from circumnav_jax.sim import visibility
+from circumnav_jax.sim.open_loop import StereoParams
+from circumnav_jax.agent.topology import link_table, neighbour_table
 from circumnav_jax.sim.scenario import Params, Scenario
 
-__all__ = ["TargetPath", "CommParams", "ClosedLoopParams", "default_closed_loop_params", "waypoint_reference",
-           "Message", "AgentState", "OwnMeasurements", "Inbox", "AgentCommand", "agent_predict", "agent_update",
-           "LoopNoise", "draw_loop_noise", "draw_step_noise", "simulate_closed_loop", "run_closed_loop", "LoopRecord",
-           "REMAT_SAVED"]
+__all__ = ["REMAT_SAVED", "TargetPath", "CommParams", "ClosedLoopParams", "default_closed_loop_params", "waypoint_reference", "LoopRecord", "LoopNoise", "draw_step_noise", "draw_loop_noise", "simulate_closed_loop", "run_closed_loop"]
+
 
 # Under ``remat=True`` reverse mode stores, besides each step's carry, these named values of
 # the step: the visibility mask and the UWB ranges after Algorithm 1. Each is cheap to store
@@ -82,7 +84,7 @@ class ClosedLoopParams(NamedTuple):
       this std (m; "initial positions approximately known", paper Sec. V-A), P0 = sigma^2.
     """
 
-    control: fc.ControlParams
+    control: ControlParams
     dkf: DkfParams
     path: TargetPath
     comm: CommParams
@@ -100,7 +102,7 @@ def default_closed_loop_params(n_agents: int, dt: float = 0.1, dtype=np.float64,
     spread over half a circle at the start; Q_i0 matched to the disturbances, epsilon 0.5."""
     qv = dt * dt * (accel_sigma ** 2 + jitter ** 2)
     p = ClosedLoopParams(
-        control=fc.ControlParams(),
+        control=ControlParams(),
         dkf=DkfParams(q=np.array([1e-5, 1e-5, qv, qv]), epsilon=np.asarray(0.5)),
         path=TargetPath(waypoints=np.zeros((2, 2)), speed=0.0, jitter=jitter),
         comm=CommParams(adjacency=1.0 - np.eye(n_agents)),
@@ -128,169 +130,6 @@ def waypoint_reference(t, path: TargetPath):
     v = jnp.where(moving, path.speed * direction, 0.0)
     return p, v
 
-
-# ---- what agents have and send -----------------------------------------------------------
-#
-# Shapes. Every agent-level quantity has a shape A: () for one agent (onboard), (N,) + S in
-# the simulator (all agents at once, then the batch of trials S = (B,) last, so that XLA's
-# loops run over trials and vectorise). A neighbour-level quantity has shape (M,) + A, a
-# table over all N agents (N,) + A. 2-vectors are pairs of leaves (x, y); the filter states
-# are flat leaves (structure of arrays, :class:`~circumnav_jax.estimation.relative_kf.FlatOps`,
-# :class:`~circumnav_jax.estimation.event_triggered_dkf.FlatDkfOps`). The same functions serve one
-# agent and the whole batched network, with elementwise arithmetic only.
-
-class Message(NamedTuple):
-    """What agent j broadcasts at step k."""
-
-    theta: jnp.ndarray  # its oscillator phase
-    u_prev: tuple  # (x, y) u_j,k-1
-    delta: tuple  # (x, y) its VIO displacement delta_j,k
-    prior: tuple  # its DKF prior xbar^j_j0, P^-_j0 as 14 flat leaves (event_triggered_dkf.flatten_state)
-    q: tuple  # (x, y) stereo q_j0, NaN when not visible
-    R_q: tuple  # (3 leaves) the upper triangle of Sigma^j_j0,q
-    phase_table: jnp.ndarray  # (N,) + A: the phases it knows of every agent (relayed: multi-hop)
-    phase_age: jnp.ndarray  # (N,) + A: their ages in steps (its own: 0)
-
-
-class AgentState(NamedTuple):
-    """Everything agent i carries between steps (M = N - 1 neighbour slots)."""
-
-    rel: tuple  # relative filters to each neighbour: 16 flat leaves of shape (M,) + A
-    dkf: tuple  # target filter: 14 flat leaves (x_0..x_3, upper triangle of P)
-    theta: jnp.ndarray
-    psi: jnp.ndarray  # its yaw as it knows it (VIO attitude)
-    u: tuple  # (x, y) u_i,k-1: the command being flown
-    age: jnp.ndarray  # (M,) + A steps since the last direct message from each neighbour
-    phase_table: jnp.ndarray  # (N,) + A freshest known phase of every agent (direct or relayed)
-    phase_age: jnp.ndarray  # (N,) + A its age in steps
-    u_rx: tuple  # (x, y) of shape (M,) + A: last received u_j
-
-
-class OwnMeasurements(NamedTuple):
-    """Agent i's sensors at step k: UWB ranges to each neighbour ((M,) + A), VIO delta (x, y),
-    yaw, stereo q_i0 (x, y; NaN when not visible) with R_q (3 leaves: the upper triangle)."""
-
-    d: jnp.ndarray
-    delta: tuple
-    psi: jnp.ndarray
-    q: tuple
-    R_q: tuple
-
-
-class Inbox(NamedTuple):
-    """Neighbours' messages (each leaf with a leading neighbour axis M) and whether each
-    arrived this step."""
-
-    received: jnp.ndarray
-    msg: Message
-
-
-class AgentCommand(NamedTuple):
-    """Agent outputs of a step: acceleration u (x, y), yaw increment u_psi, and diagnostics."""
-
-    u: tuple
-    u_psi: jnp.ndarray
-    u1: tuple
-    u2: tuple
-    n_live: jnp.ndarray
-    dkf_mode: jnp.ndarray
-
-
-def _slot(table, index):
-    """A bool mask over the table's first axis (all agents): True at each agent's own slot."""
-    n = table.shape[0]
-    idx = jnp.arange(n).reshape((n,) + (1,) * jnp.ndim(index))
-    return idx == index
-
-
-def _pick(table, idx):
-    """table[idx] along the first axis for an index array idx ((M,) + A): one-hot sums (elementwise)."""
-    out = None
-    for t in range(table.shape[0]):
-        term = jnp.where(idx == t, table[t], jnp.zeros((), table.dtype))
-        out = term if out is None else (out | term if table.dtype == bool else out + term)
-    return out
-
-
-def agent_predict(state: AgentState, meas: OwnMeasurements, index, dkf_filter: TargetFilter, dkfp: DkfParams):
-    """Step 3 for agent i: the DKF prior (eq:predictDKF) and the message it broadcasts."""
-    prior = dkf_filter.flat.predict(state.dkf, state.u, dkfp)
-    own = _slot(state.phase_table, index)
-    msg = Message(theta=state.theta, u_prev=state.u, delta=meas.delta, prior=prior, q=meas.q, R_q=meas.R_q,
-                  phase_table=jnp.where(own, state.theta, state.phase_table),
-                  phase_age=jnp.where(own, 0, state.phase_age + 1))
-    return prior, msg
-
-
-def agent_update(state: AgentState, prior, meas: OwnMeasurements, inbox: Inbox, index, nbr_row,
-                 rel_filter: RelativeFilter, dkf_filter: TargetFilter, filt_params, dkfp: DkfParams,
-                 cp: fc.ControlParams, timeout_steps, dt: float, sharpness=None, running=None):
-    """Step 4 for agent i (``index``; ``nbr_row``: the slots of its M neighbours), from its own
-    data only: relative filters, DKF update, liveness, oscillator, formation and yaw control.
-
-    Liveness: a neighbour whose *direct* messages stopped for ``timeout_steps`` leaves the
-    control sum u1 (its relative filter is no longer updated); the oscillator and the live
-    count N use the freshest phase known through any path (phases are relayed), so a lost
-    link alone does not make two agents claim the same slot. ``sharpness``: None (the exact
-    saturation, what flies) or the smooth surrogate's p used by the tuning
-    (:func:`formation_control.saturate_xy`). ``running`` (simulation only; None onboard):
-    the simulator's failure flag, False once the agent's quadrotor has failed and its
-    computer stopped; nothing a stopped agent computes is flown or sent, so no truth
-    reaches a running agent. A stopped agent's relative filters keep their state, and what
-    it computes from them (recorded, never flown) uses the kept state; the caller freezes
-    the rest. Freezing the filters here, before the DKF and the controller read them, also
-    lets XLA compute the filter update once instead of once per kernel that reads it.
-    Reverse mode: :func:`adjoint.barrier` at the relative filters' and the DKF's outputs,
-    the DKF prior, the neighbours' phases and the command (a no-op for the values; folded
-    away when the control parameters are constants).
-    """
-    one = adjoint.runtime_one(cp.rho)
-    rx = inbox.received
-    msg = inbox.msg
-    u_rx = tuple(jnp.where(rx, a, b) for a, b in zip(msg.u_prev, state.u_rx))
-    dx = jnp.where(rx, meas.delta[0] - msg.delta[0], jnp.nan)
-    dy = jnp.where(rx, meas.delta[1] - msg.delta[1], jnp.nan)
-    rel_in = (meas.d, dx, dy, state.u[0] - u_rx[0], state.u[1] - u_rx[1])
-    rel, _ = rel_filter.flat.step(state.rel, rel_in, filt_params)
-    if running is not None:
-        rel = tuple(jnp.where(running, a, b) for a, b in zip(rel, state.rel))
-    rel = adjoint.barrier(rel, one)
-    prior = adjoint.barrier(prior, one)
-    nb = FlatNeighbours(mask=rx, q=msg.q, R_q=msg.R_q, x_prior=msg.prior[:4], P_prior=msg.prior[4:],
-                        x_rel=rel[:4], P_rel=rel[4:14])
-    dkf, dinfo = dkf_filter.flat.update(prior, meas.q + meas.R_q, nb, dkfp)
-    dkf = adjoint.barrier(dkf, one)
-    age = jnp.where(rx, 0, state.age + 1)
-    direct = age < timeout_steps
-    # freshest phase of every agent: own table aged one step, or what a neighbour relays
-    # (the first of equally fresh candidates: own, then neighbours in slot order)
-    big = jnp.iinfo(jnp.int32).max // 2
-    best_age, best_th = state.phase_age + 1, state.phase_table
-    for m in range(rx.shape[0]):
-        cand = jnp.where(rx[m], msg.phase_age[m], big)
-        better = cand < best_age
-        best_age = jnp.where(better, cand, best_age)
-        best_th = jnp.where(better, msg.phase_table[m], best_th)
-    own = _slot(best_age, index)
-    phase_age = jnp.where(own, 0, jnp.minimum(best_age, big))
-    phase_table = jnp.where(own, state.theta, best_th)
-    known = phase_age < timeout_steps
-    n_live = jnp.sum(known, axis=0)
-    dtheta = 2.0 * jnp.pi * dt / cp.period
-    theta_j = _pick(phase_table, nbr_row) + dtheta * _pick(phase_age, nbr_row)  # predicted to now
-    theta_j = adjoint.barrier(theta_j, one)
-    alive_j = _pick(known, nbr_row)
-    u, u1, u2 = fc.formation_control_xy(state.theta, theta_j, direct & alive_j, dkf[0:2], dkf[2:4], rel[0:2],
-                                        rel[2:4], cp, dt, sharpness)
-    theta = fc.oscillator_step(state.theta, theta_j, alive_j, n_live, cp, dt)
-    u_psi, _ = fc.yaw_control(meas.psi, dkf[0:2], cp)
-    u = adjoint.barrier(u, one)
-    new = AgentState(rel=rel, dkf=dkf, theta=theta, psi=meas.psi, u=u, age=age, phase_table=phase_table,
-                     phase_age=phase_age, u_rx=u_rx)
-    return new, AgentCommand(u=u, u_psi=u_psi, u1=u1, u2=u2, n_live=n_live, dkf_mode=dinfo.mode)
-
-
-# ---- the loop ----------------------------------------------------------------------------
 
 class LoopRecord(NamedTuple):
     """Per-step truth and agent outputs (leading axis T; k = 1..T)."""

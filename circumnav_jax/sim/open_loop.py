@@ -32,13 +32,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from circumnav_jax.sim import dynamics, sensors, visibility
+from circumnav_jax.agent.topology import link_table
 from circumnav_jax.estimation import uwb_preprocessing
+from circumnav_jax.sim import dynamics, sensors, visibility
 from circumnav_jax.sim.scenario import Params, Scenario
 
-__all__ = ["TargetParams", "StereoParams", "OpenLoopParams", "OpenLoopTrajectory",
-           "default_open_loop_params", "neighbour_table", "link_table", "target_script",
-           "stereo_sigma", "stereo_measurements", "simulate_open_loop"]
+__all__ = ["TargetParams", "StereoParams", "OpenLoopParams", "default_open_loop_params", "target_script", "stereo_sigma", "OpenLoopTrajectory", "stereo_measurements", "simulate_open_loop"]
 
 
 class TargetParams(NamedTuple):
@@ -93,20 +92,6 @@ def default_open_loop_params(n_agents: int = 2, dtype=np.float64) -> OpenLoopPar
         occluders_follow=0.0,
         phase0=np.pi / 2 + 2 * np.pi * np.arange(n_agents) / n_agents)
     return jax.tree_util.tree_map(lambda v: np.asarray(v, dtype=dtype), p)
-
-
-def neighbour_table(n: int) -> np.ndarray:
-    """(N, N-1): row i lists the other agents j != i in increasing order (static)."""
-    return np.array([[j for j in range(n) if j != i] for i in range(n)], dtype=np.int32)
-
-
-def link_table(n: int):
-    """Unordered links (L, 2) with i < j, and (N, N-1) the link index of (i, nbr[i, m])."""
-    links = [(i, j) for i in range(n) for j in range(i + 1, n)]
-    index = {pair: k for k, pair in enumerate(links)}
-    nbr = neighbour_table(n)
-    of = np.array([[index[(min(i, j), max(i, j))] for j in nbr[i]] for i in range(n)], dtype=np.int32)
-    return np.array(links, dtype=np.int32).reshape(-1, 2), of
 
 
 def _smoothstep(x):

@@ -1,4 +1,9 @@
-"""Scenario (static configuration) and Params (array parameters).
+"""Scenario (static configuration) and Params (array parameters) of a simulated run.
+
+Params bundles the truth noise (:class:`NoiseParams`), what the filters assume
+(:class:`~circumnav_jax.estimation.uwb_preprocessing.UwbParams`,
+:class:`~circumnav_jax.estimation.relative_kf.RelFilterParams`, defined beside the filters
+they parameterise) and the reference trajectory (:class:`TrajectoryParams`).
 
 The split is what lets one compiled function serve a whole sweep: everything in
 :class:`Scenario` is a Python value baked into the trace (array shapes, loop lengths,
@@ -16,6 +21,9 @@ import math
 from typing import NamedTuple
 
 import numpy as np
+
+from circumnav_jax.estimation.relative_kf import RelFilterParams
+from circumnav_jax.estimation.uwb_preprocessing import UwbParams
 
 __all__ = [
     "Scenario",
@@ -90,34 +98,6 @@ class NoiseParams(NamedTuple):
     vio_sigma: float | np.ndarray = 0.01
     vio_bias: float | np.ndarray = 0.0
     accel_sigma: float | np.ndarray = 0.2
-
-
-class UwbParams(NamedTuple):
-    """Algorithm 1 parameters: sigma*_uwb (gate is 3 sigma) and the EWM weight beta."""
-
-    sigma_star: float | np.ndarray = 0.10
-    beta: float | np.ndarray = 0.9
-
-
-class RelFilterParams(NamedTuple):
-    """What the relative-localization filters assume (paper Sec. V-A).
-
-    q: diagonal of Q_ij (4,), process noise of x_ij = [p_ij, v_ij].
-    sigma_star: diagonal of Sigma*_ij (3,), noise of z = [y, xi].
-    sigma_delta: diagonal of Sigma_ij,delta (2,), relative-displacement noise.
-    a: tanh rate of the modified KF weighting tanh(a k), in (0, 1).
-    p0: initial covariance P_0 = p0 * I (xhat_0 = 0 as in the paper).
-    rls_lambda: forgetting factor of the RLS baseline, in (0, 1].
-    rls_p0: initial RLS covariance rls_p0 * I.
-    """
-
-    q: np.ndarray = np.full(4, 2e-4)
-    sigma_star: np.ndarray = np.array([0.025, 0.002, 0.002])
-    sigma_delta: np.ndarray = np.array([0.002, 0.002])
-    a: float | np.ndarray = 0.05
-    p0: float | np.ndarray = 1.0
-    rls_lambda: float | np.ndarray = 0.99
-    rls_p0: float | np.ndarray = 100.0
 
 
 class TrajectoryParams(NamedTuple):

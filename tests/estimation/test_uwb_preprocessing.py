@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 
 from circumnav_jax.reference import numpy_filters as nr
 from circumnav_jax.estimation import uwb_preprocessing as uwb
-from circumnav_jax.sim.scenario import UwbParams
+from circumnav_jax.estimation.uwb_preprocessing import UwbParams
 
 R_PER_PERIOD = 20
 N_PERIODS = 3

@@ -7,6 +7,7 @@ import pytest
 
 from circumnav_jax.estimation import network_estimation as ce
 from circumnav_jax.estimation import event_triggered_dkf as dkf
+from circumnav_jax.agent import topology
 from circumnav_jax.sim import open_loop as ols
 from circumnav_jax.sim import visibility
 from circumnav_jax.experiment.montecarlo import run_trials
@@ -87,8 +88,8 @@ def test_walking_target_script_and_truth():
 
 def test_relative_inputs_index_ordered_pairs():
     n = 3
-    nbr = ols.neighbour_table(n)
-    links, link_of = ols.link_table(n)
+    nbr = topology.neighbour_table(n)
+    links, link_of = topology.link_table(n)
     d = jnp.asarray([10.0, 20.0, 30.0])  # links (0,1), (0,2), (1,2)
     delta = jnp.asarray([[1.0, 0.0], [0.0, 2.0], [3.0, 3.0]])
     u = 2.0 * delta
@@ -113,7 +114,7 @@ def _network_inputs(n=3, seed=0):
 
 def test_network_without_messages_is_the_local_kf():
     states, q, R, u, rx, rP = _network_inputs()
-    nbr = ols.neighbour_table(3)
+    nbr = topology.neighbour_table(3)
     params = dkf.DkfParams(q=np.full(4, 1e-3), epsilon=np.asarray(0.5))
     none = jnp.zeros((3, 2), bool)
     a, ia, _ = ce.target_step(dkf.event_triggered_dkf(), states, q, R, u, rx, rP, nbr, none, params)

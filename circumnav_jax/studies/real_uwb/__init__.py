@@ -70,8 +70,16 @@ from circumnav_jax.studies.real_uwb.data import (
     range_error_stats,
     takeoff_time,
 )
-from circumnav_jax.studies.real_uwb.study import main_summary, run, simulated_table_i
-from circumnav_jax.studies.real_uwb.setup import RHO_MIN, SIM_TABLE_I_FALLBACK, VARIANTS, StudyConfig, Variant
 from circumnav_jax.studies.real_uwb.per_trial import event_params, run_events, trial
+from circumnav_jax.studies.real_uwb.setup import (
+    LABELS,
+    METHODS,
+    RHO_MIN,
+    SIM_TABLE_I_FALLBACK,
+    VARIANTS,
+    StudyConfig,
+    Variant,
+)
+from circumnav_jax.studies.real_uwb.study import main_summary, run, simulated_table_i
 
-__all__ = ["PairArrays", "RHO_MIN", "SIM_TABLE_I_FALLBACK", "StudyConfig", "VARIANTS", "Variant", "center_range", "dense_arrays", "event_params", "fixed_period_usable_updates", "main_summary", "planar_range", "prepare", "range_error_stats", "run", "run_events", "simulated_table_i", "takeoff_time", "trial"]
+__all__ = ["LABELS", "METHODS", "PairArrays", "RHO_MIN", "SIM_TABLE_I_FALLBACK", "StudyConfig", "VARIANTS", "Variant", "center_range", "dense_arrays", "event_params", "fixed_period_usable_updates", "main_summary", "planar_range", "prepare", "range_error_stats", "run", "run_events", "simulated_table_i", "takeoff_time", "trial"]

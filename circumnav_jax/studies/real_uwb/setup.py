@@ -7,8 +7,9 @@ from typing import NamedTuple
 import jax.numpy as jnp
 
 from circumnav_jax.datasets import miluv
+from circumnav_jax.studies.relative_localization.setup import LABELS, METHODS  # the methods compared, as in simulation
 
-__all__ = ["RHO_MIN", "SIM_TABLE_I_FALLBACK", "VARIANTS", "StudyConfig", "Variant"]
+__all__ = ["LABELS", "METHODS", "RHO_MIN", "SIM_TABLE_I_FALLBACK", "VARIANTS", "StudyConfig", "Variant"]
 
 
 RHO_MIN = 0.1

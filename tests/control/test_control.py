@@ -9,11 +9,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from circumnav_jax.control import formation, oscillator, yaw
+from circumnav_jax.control.params import default_control_params
+from circumnav_jax.numerics.angles import wrap_angle
 from circumnav_jax.sim import closed_loop as cl
-from circumnav_jax.control import formation_control as fc
 from circumnav_jax.sim.scenario import Scenario, default_params
 
-CP = fc.default_control_params()
+CP = default_control_params()
 DT = 0.1
 
 
@@ -25,7 +27,7 @@ def _oscillators(theta0, steps, n_live_of=None, alive=None):
 
     def step(th, _):
         n_live = int(alive.sum())
-        new = jax.vmap(lambda ti, tj, aj: fc.oscillator_step(ti, tj, aj, n_live, CP, DT))(th, th[nbr], alive[nbr])
+        new = jax.vmap(lambda ti, tj, aj: oscillator.oscillator_step(ti, tj, aj, n_live, CP, DT))(th, th[nbr], alive[nbr])
         return new, None
 
     return np.asarray(jax.lax.scan(step, jnp.asarray(theta0), None, length=steps)[0])
@@ -38,10 +40,10 @@ def _gap_error_deg(theta):
 
 
 def test_gain_vector_follows_the_live_count():
-    np.testing.assert_array_equal(fc.oscillator_gains(2, 4, 1.0), [1, 0, 0, 0])
-    np.testing.assert_array_equal(fc.oscillator_gains(3, 4, 1.0), [1, 0, 0, 0])
-    np.testing.assert_array_equal(fc.oscillator_gains(4, 4, 1.0), [1, 1, 0, 0])
-    np.testing.assert_array_equal(fc.oscillator_gains(5, 5, 2.0), [2, 2, 0, 0, 0])
+    np.testing.assert_array_equal(oscillator.oscillator_gains(2, 4, 1.0), [1, 0, 0, 0])
+    np.testing.assert_array_equal(oscillator.oscillator_gains(3, 4, 1.0), [1, 0, 0, 0])
+    np.testing.assert_array_equal(oscillator.oscillator_gains(4, 4, 1.0), [1, 1, 0, 0])
+    np.testing.assert_array_equal(oscillator.oscillator_gains(5, 5, 2.0), [2, 2, 0, 0, 0])
 
 
 @pytest.mark.parametrize("n", [2, 3, 4, 5, 6])
@@ -57,34 +59,34 @@ def test_three_to_two_after_a_failure_ends_antipodal():
     assert _gap_error_deg(th3) < 0.5
     # agent 2 fails: the others re-derive N = 2 and G = (g, 0)
     th2 = _oscillators(th3, 600, alive=[True, True, False])[:2]
-    assert abs(np.degrees(abs(fc.wrap_angle(th2[0] - th2[1]))) - 180.0) < 0.5
+    assert abs(np.degrees(abs(wrap_angle(th2[0] - th2[1]))) - 180.0) < 0.5
     # pitfall 1: a stale gain vector with a positive second harmonic (G = (g, g), computed
     # for a larger N) stalls the pair: sin(phi) (1 + cos(phi)) has a double root at pi, so it
     # creeps (measured: still ~10 deg off after 60 s) where the re-derived gains are exact
     nbr = np.array([[1], [0]])
 
     def stale(th, _):
-        return jax.vmap(lambda ti, tj: fc.oscillator_step(ti, tj, jnp.ones(1, bool), 4, CP, DT))(th, th[nbr]), None
+        return jax.vmap(lambda ti, tj: oscillator.oscillator_step(ti, tj, jnp.ones(1, bool), 4, CP, DT))(th, th[nbr]), None
 
     th_bad = np.asarray(jax.lax.scan(stale, jnp.asarray(th3[:2]), None, length=600)[0])
-    assert abs(np.degrees(abs(fc.wrap_angle(th_bad[0] - th_bad[1]))) - 180.0) > 5.0
+    assert abs(np.degrees(abs(wrap_angle(th_bad[0] - th_bad[1]))) - 180.0) > 5.0
 
 
 @settings(max_examples=50, deadline=None)
 @given(st.floats(0.01, 10.0), st.lists(st.floats(-1e3, 1e3), min_size=2, max_size=2))
 def test_saturation_bounds_the_norm(U, u):
-    s = np.asarray(fc.saturate(U, jnp.asarray(u)))
+    s = np.asarray(formation.saturate(U, jnp.asarray(u)))
     assert np.linalg.norm(s) <= U * (1 + 1e-12)
     if np.linalg.norm(u) <= U:
         np.testing.assert_allclose(s, u, rtol=1e-12, atol=1e-150)  # ||u|| < 1e-154: ||u||^2 underflows to 0, s = 0
-    assert np.all(np.isfinite(np.asarray(jax.grad(lambda v: jnp.sum(fc.saturate(1.0, v)))(jnp.zeros(2)))))
+    assert np.all(np.isfinite(np.asarray(jax.grad(lambda v: jnp.sum(formation.saturate(1.0, v)))(jnp.zeros(2)))))
 
 
 def test_desired_velocity_moves_the_desired_position_one_step():
     # pitfall 7: v*_i0 = (R_dtheta - I) p*_i0 / dt, so p*(theta + dtheta) = p*(theta) + dt v*(theta)
     theta = 0.7
-    p, v = fc.desired_states(jnp.asarray(theta), CP, DT)
-    p_next, _ = fc.desired_states(jnp.asarray(theta + 2 * np.pi * DT / float(CP.period)), CP, DT)
+    p, v = formation.desired_states(jnp.asarray(theta), CP, DT)
+    p_next, _ = formation.desired_states(jnp.asarray(theta + 2 * np.pi * DT / float(CP.period)), CP, DT)
     np.testing.assert_allclose(p + DT * v, p_next, rtol=1e-12)
     np.testing.assert_allclose(np.linalg.norm(p), float(CP.rho), rtol=1e-12)
 
@@ -93,7 +95,7 @@ def test_yaw_error_is_wrapped_across_pi():
     # target straight behind the yaw: psihat = pi - 0.1 seen from psi = -pi + 0.1 is 0.2 rad away, not 2 pi - 0.2
     psihat = np.pi - 0.1
     p_i0 = -jnp.array([np.cos(psihat), np.sin(psihat)])  # the target lies along psihat from the quad
-    u, ph = fc.yaw_control(jnp.asarray(-np.pi + 0.1), p_i0, CP)
+    u, ph = yaw.yaw_control(jnp.asarray(-np.pi + 0.1), p_i0, CP)
     np.testing.assert_allclose(ph, psihat, rtol=1e-12)
     np.testing.assert_allclose(u, -float(CP.k_psi) * 0.2, rtol=1e-9)
 
@@ -153,7 +155,7 @@ def test_failure_three_to_two_ends_antipodal(loop_runs):
     n_live = np.asarray(rec.n_live)
     assert n_live[-1, 0] == 2 and n_live[-1, 2] == 2  # detected by the timeout, N re-derived
     rel = _rel(rec)[-1]
-    gap = np.degrees(abs(fc.wrap_angle(np.arctan2(rel[0, 1], rel[0, 0]) - np.arctan2(rel[2, 1], rel[2, 0]))))
+    gap = np.degrees(abs(wrap_angle(np.arctan2(rel[0, 1], rel[0, 0]) - np.arctan2(rel[2, 1], rel[2, 0]))))
     assert abs(gap - 180.0) < 20.0, gap
 
 

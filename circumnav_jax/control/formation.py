@@ -1,98 +1,22 @@
-"""Formation and yaw control (paper Sec. V "Circumnavigation Control"), per agent, pure.
+"""The formation controller (paper Sec. V "Circumnavigation Control"), per agent, pure.
 
-* :func:`oscillator_gains` -- the gain vector G for the number of live agents: G_l = g for
-  1 <= l <= floor(N/2), 0 above, which makes the evenly spaced (splay) state the stable one
-  (Sepulchre, Paley, Leonard 2007; DESIGN pitfall 1). It is recomputed whenever N changes.
-* :func:`oscillator_step` -- eq:oscillator,
-  theta_i <- theta_i + Delta_theta + dt sum_j sum_l G_l / (l N) sin(l (theta_i - theta_j)),
-  over the live agents j (the self term is zero).
 * :func:`desired_states` -- eq:desired_pos_i0 and eq:desired_pos_ij; v*_i0 uses p*_i0
   (DESIGN pitfall 7).
 * :func:`formation_control` -- eq:formationtrackingcontrol with the saturation
   s(U, u) = min(U, ||u||) / ||u|| u, the PD term u1 over neighbours and the target, the
   radius term u2 and the feed-forward (R_Delta_theta - I) v*_i0 / dt.
-* :func:`yaw_control` -- eq:yawcontrol with the error wrapped to (-pi, pi] (DESIGN pitfall 2).
 
 All inputs are what agent i has: its own estimates and its neighbours' broadcast phases.
 """
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import jax.numpy as jnp
-import numpy as np
 
+from circumnav_jax.control.params import ControlParams
 from circumnav_jax.numerics import vecmath
-from circumnav_jax.numerics.angles import wrap_angle
 
-__all__ = ["ControlParams", "default_control_params", "oscillator_gains", "oscillator_step",
-           "desired_states", "desired_xy", "saturate", "saturate_xy", "formation_control", "formation_control_xy", "yaw_control", "bearing_phase"]
-
-
-class ControlParams(NamedTuple):
-    """Gains of the formation and yaw controllers (arrays: sweepable and differentiable).
-
-    rho: circle radius (m); period: seconds a revolution (Delta_theta = 2 pi dt / period);
-    g: oscillator coupling G_l for l <= floor(N/2); kp, kv: PD gains of u1; k_rho: radius
-    gain of u2; u1_max, u2_max: saturation bounds U1, U2 (m/s^2); k_psi: yaw gain (per step).
-
-    Defaults (the paper gives none): rho 3 m and 30 s a revolution (DESIGN.md, outdoors);
-    kp = kv = 1.5 and g = 3 chosen from eight (kp, kv, g) settings in the circumnavigation
-    scenario (24 trials, seed 5; N = 3 with a failure, N = 5 and 8 without) as the one with the
-    smallest spacing error at N = 8 (8.0 deg, against 10.5 deg for kp 0.6, kv 1.2, g 1);
-    k_rho 0.3, U1 2, U2 1 m/s^2, k_psi 0.5 per step. The tuning issue may improve them.
-    """
-
-    rho: float | np.ndarray = 3.0
-    period: float | np.ndarray = 30.0
-    g: float | np.ndarray = 3.0
-    kp: float | np.ndarray = 1.5
-    kv: float | np.ndarray = 1.5
-    k_rho: float | np.ndarray = 0.3
-    u1_max: float | np.ndarray = 2.0
-    u2_max: float | np.ndarray = 1.0
-    k_psi: float | np.ndarray = 0.5
-
-
-def default_control_params(dtype=np.float64) -> ControlParams:
-    import jax
-
-    return jax.tree_util.tree_map(lambda v: np.asarray(v, dtype=dtype), ControlParams())
-
-
-def oscillator_gains(n_live, n_max: int, g):
-    """G (n_max,): g for harmonics 1 <= l <= floor(n_live / 2), else 0 (n_live may be traced)."""
-    return _gain(jnp.arange(1, n_max + 1), n_live, g)
-
-
-def _gain(l, n_live, g):
-    """G_l: g for harmonic l <= floor(n_live / 2), else 0 (broadcasting)."""
-    return jnp.where(l <= n_live // 2, g, 0.0)
-
-
-def oscillator_step(theta_i, theta_j, alive_j, n_live, params: ControlParams, dt: float):
-    """eq:oscillator for agent i.
-
-    Args:
-      theta_i: own phase; theta_j: (M,) neighbours' phases (as received or predicted);
-      alive_j: (M,) bool, neighbour counted as live; n_live: live agents including i.
-      Any trailing batch shape A works: theta_i, n_live of shape A, theta_j, alive_j (M,) + A.
-    """
-    n_max = theta_j.shape[0] + 1
-    # sin(l d), d = theta_i - theta_j, from the phases' sin and cos (those of the desired
-    # states) by the angle-difference formula and sin((l+1) d) = 2 cos d sin(l d) - sin((l-1) d)
-    si, ci = vecmath.sincos(theta_i)
-    sj, cj = vecmath.sincos(theta_j)
-    sin_d, cos_d = si * cj - ci * sj, ci * cj + si * sj  # (M,) + A
-    coupling = 0.0
-    sin_prev, sin_l = jnp.zeros_like(sin_d), sin_d
-    for l in range(1, n_max + 1):
-        G_l = _gain(l, n_live, params.g)
-        coupling = coupling + G_l / (l * n_live) * jnp.sum(jnp.where(alive_j, sin_l, 0.0), axis=0)
-        sin_prev, sin_l = sin_l, 2.0 * cos_d * sin_l - sin_prev
-    dtheta = 2.0 * jnp.pi * dt / params.period
-    return wrap_angle(theta_i + dtheta + dt * coupling)
+__all__ = ["desired_xy", "desired_states", "saturate_xy", "saturate", "formation_control_xy", "formation_control"]
 
 
 def desired_xy(theta, params: ControlParams, dt: float):
@@ -179,16 +103,3 @@ def formation_control(theta_i, theta_j, alive_j, p_i0, v_i0, p_ij, v_ij, params:
                                      (v_i0[..., 0], v_i0[..., 1]), (p_ij[..., 0], p_ij[..., 1]),
                                      (v_ij[..., 0], v_ij[..., 1]), params, dt)
     return jnp.stack(u, -1), jnp.stack(u1, -1), jnp.stack(u2, -1)
-
-
-def bearing_phase(p_i0):
-    """theta_i = atan2 of p_i0 = p_i - p_0: the agent's angle about the target (initial phase)."""
-    return jnp.arctan2(p_i0[..., 1], p_i0[..., 0])
-
-
-def yaw_control(psi, p_i0, params: ControlParams):
-    """eq:yawcontrol: u_psi = -K_psi wrap(psi - psihat), psihat = atan2(-p_y, -p_x); returns (u_psi, psihat).
-    p_i0: an array (..., 2) or a pair (x, y)."""
-    px, py = (p_i0[0], p_i0[1]) if isinstance(p_i0, tuple) else (p_i0[..., 0], p_i0[..., 1])
-    psihat = jnp.arctan2(-py, -px)
-    return -params.k_psi * wrap_angle(psi - psihat), psihat

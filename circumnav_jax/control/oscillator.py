@@ -1,0 +1,55 @@
+"""The coupled phase oscillator (paper eq:oscillator), per agent, pure.
+
+* :func:`oscillator_gains` -- the gain vector G for the number of live agents: G_l = g for
+  1 <= l <= floor(N/2), 0 above, which makes the evenly spaced (splay) state the stable one
+  (Sepulchre, Paley, Leonard 2007; DESIGN pitfall 1). It is recomputed whenever N changes.
+* :func:`oscillator_step` -- eq:oscillator,
+  theta_i <- theta_i + Delta_theta + dt sum_j sum_l G_l / (l N) sin(l (theta_i - theta_j)),
+  over the live agents j (the self term is zero).
+
+All inputs are what agent i has: its own phase and its neighbours' broadcast phases.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from circumnav_jax.control.params import ControlParams
+from circumnav_jax.numerics import vecmath
+from circumnav_jax.numerics.angles import wrap_angle
+
+__all__ = ["oscillator_gains", "oscillator_step"]
+
+
+def oscillator_gains(n_live, n_max: int, g):
+    """G (n_max,): g for harmonics 1 <= l <= floor(n_live / 2), else 0 (n_live may be traced)."""
+    return _gain(jnp.arange(1, n_max + 1), n_live, g)
+
+
+def _gain(l, n_live, g):
+    """G_l: g for harmonic l <= floor(n_live / 2), else 0 (broadcasting)."""
+    return jnp.where(l <= n_live // 2, g, 0.0)
+
+
+def oscillator_step(theta_i, theta_j, alive_j, n_live, params: ControlParams, dt: float):
+    """eq:oscillator for agent i.
+
+    Args:
+      theta_i: own phase; theta_j: (M,) neighbours' phases (as received or predicted);
+      alive_j: (M,) bool, neighbour counted as live; n_live: live agents including i.
+      Any trailing batch shape A works: theta_i, n_live of shape A, theta_j, alive_j (M,) + A.
+    """
+    n_max = theta_j.shape[0] + 1
+    # sin(l d), d = theta_i - theta_j, from the phases' sin and cos (those of the desired
+    # states) by the angle-difference formula and sin((l+1) d) = 2 cos d sin(l d) - sin((l-1) d)
+    si, ci = vecmath.sincos(theta_i)
+    sj, cj = vecmath.sincos(theta_j)
+    sin_d, cos_d = si * cj - ci * sj, ci * cj + si * sj  # (M,) + A
+    coupling = 0.0
+    sin_prev, sin_l = jnp.zeros_like(sin_d), sin_d
+    for l in range(1, n_max + 1):
+        G_l = _gain(l, n_live, params.g)
+        coupling = coupling + G_l / (l * n_live) * jnp.sum(jnp.where(alive_j, sin_l, 0.0), axis=0)
+        sin_prev, sin_l = sin_l, 2.0 * cos_d * sin_l - sin_prev
+    dtheta = 2.0 * jnp.pi * dt / params.period
+    return wrap_angle(theta_i + dtheta + dt * coupling)
