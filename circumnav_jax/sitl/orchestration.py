@@ -256,10 +256,11 @@ def _send_forged(manifest, port, now):
     """Two packets a forger would send to agent 0: unsigned, and signed with the wrong key."""
     from circumnav_onboard import link as L
     from circumnav_onboard.runtime import link_schema
+    from circumnav_onboard.udp import udp_socket
 
     schema = link_schema(manifest)
     fields = {n: np.zeros(s) for n, s in schema.fields}
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+    with udp_socket(proto=0) as s:  # the default protocol, unbound
         for key in (None, secrets.token_bytes(32)):
             s.sendto(L.encode(schema, 1, 10 ** 6, now, fields, key=key), ("127.0.0.1", port))
 

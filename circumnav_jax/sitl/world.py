@@ -55,7 +55,6 @@ import json
 import math
 import os
 import signal
-import socket
 import sys
 import threading
 import time
@@ -133,6 +132,7 @@ class World:
     def __init__(self, cfg: dict, vehicle_factory=None):
         self.cfg = cfg
         feed = _import_onboard()
+        from circumnav_onboard.udp import udp_socket
         factory = vehicle_factory or _default_vehicle_factory()
         n = self.n = cfg["n_agents"]
         self.t0 = cfg["t0"]
@@ -162,8 +162,7 @@ class World:
                     position_ned=(float(pos[i, 1]), float(pos[i, 0]), -cfg["altitude_m"]),
                     yaw_ned=float(enu_to_ned_yaw(yaw[i])), seed=int(r_veh.integers(2 ** 31)),
                     clock=time.monotonic, **vkw))
-            self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
-            self.sock.setblocking(False)
+            self.sock = udp_socket(blocking=False)  # IPPROTO_UDP, unbound (a sender), non-blocking
             self.senders = [feed.FeedSender((host, p), sock=self.sock) for p in cfg["feed_ports"]]
         except BaseException:
             self.close()

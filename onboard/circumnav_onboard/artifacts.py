@@ -9,7 +9,7 @@ ahead of time for its packed input shapes and warms it up. :class:`Artifacts` is
 fly only after :meth:`Artifacts.warm_up` has run every function (the runtime will not arm
 before).
 
-Calling convention (see ``circumnav_jax.export``): every function takes three packed
+Calling convention (see ``circumnav_jax.agent.export``): every function takes three packed
 vectors (float64, int32, bool) and returns three; the manifest lists each named leaf's
 [name, dtype, offset, shape]. :class:`PackedFunction` packs a dict of numpy arrays, calls
 the compiled function and unpacks its outputs into a dict of numpy arrays (copies).

@@ -2,7 +2,7 @@
 aligned depth image send to the estimator, one detection per message.
 
 Standard library + numpy only; never imports ``circumnav_jax``. Its conversion to q_i0 with
-the camera model is :func:`circumnav_jax.detection_input.detection_to_q_i0` in the library
+the camera model is :func:`circumnav_jax.estimation.detection_input.detection_to_q_i0` in the library
 and, on the companion computer, the exported ``detect`` function (``circumnav export``),
 which the runtime applies to each fresh detection received by :class:`DetectionSource`.
 
@@ -49,7 +49,7 @@ from __future__ import annotations
 
 import json
 import math
-import socket
+import socket  # noqa: F401 - importable from here as before
 import struct
 import zlib
 from collections import Counter
@@ -57,6 +57,8 @@ from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
 import numpy as np
+
+from .udp import udp_socket
 
 __all__ = ["MAGIC", "VERSION", "BINARY_SIZE", "Detection", "DecodeStats", "validate_detection",
            "encode_binary", "decode_binary", "encode_json", "decode_json", "is_fresh", "DetectionSource"]
@@ -237,9 +239,7 @@ class DetectionSource:
     datagrams are dropped and counted in ``stats`` (never raised)."""
 
     def __init__(self, bind: tuple[str, int] = ("127.0.0.1", 0), *, camera_id: int | None = None):
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind((bind[0], int(bind[1])))
-        self.sock.setblocking(False)
+        self.sock = udp_socket(bind, proto=0, blocking=False)  # proto 0: the system's default (UDP)
         self.camera_id = camera_id
         self.stats = DecodeStats()
 

@@ -2,7 +2,7 @@
 
 Standard library + numpy only; never imports ``circumnav_jax``.
 
-In the software-in-the-loop (SITL) run the world process (``circumnav_jax.sitl_world``) owns
+In the software-in-the-loop (SITL) run the world process (``circumnav_jax.sitl.world``) owns
 the truth and sends each agent its sensor samples in this format; on hardware the same
 samples come from the UWB serial parser and the stereo camera pipeline (which may publish
 them in this format too, so the runtime's input side is the same in both).
@@ -50,6 +50,8 @@ import struct
 from collections import Counter
 
 import numpy as np
+
+from .udp import udp_socket
 
 __all__ = ["MAGIC", "VERSION", "KIND_RANGE", "KIND_DETECTION", "KINDS", "HEADER", "RANGE", "DETECTION",
            "DROP_REASONS", "encode_range", "encode_detection", "decode", "FeedSender", "FeedReceiver"]
@@ -171,7 +173,7 @@ class FeedSender:
     def __init__(self, dest: tuple[str, int], *, sock: socket.socket | None = None):
         self.dest = (str(dest[0]), int(dest[1]))
         self._own_sock = sock is None
-        self.sock = sock or socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
+        self.sock = sock or udp_socket()
         self.seq: dict[str, int] = {"range": 0, "detection": 0}  # next seq of each stream
         self.sent: Counter[str] = Counter()
         self.send_errors = 0
@@ -209,14 +211,7 @@ class FeedReceiver:
                  rcvbuf: int | None = None, sock: socket.socket | None = None):
         self.own_id = None if own_id is None else int(own_id)
         if sock is None:
-            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
-            try:
-                if rcvbuf:
-                    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, int(rcvbuf))
-                sock.bind((bind[0], int(bind[1])))
-            except BaseException:
-                sock.close()
-                raise
+            sock = udp_socket(bind, rcvbuf=rcvbuf)
         sock.setblocking(False)
         self.sock = sock
         self.received: Counter[str] = Counter()

@@ -77,6 +77,8 @@ from typing import Callable, Iterable, Mapping
 
 import numpy as np
 
+from .udp import udp_socket
+
 __all__ = ["MAGIC", "VERSION", "HEADER", "TAG_SIZE", "DROP_REASONS", "Schema", "Message",
            "default_schema", "encode", "decode", "NeighbourLink", "PLACEHOLDER_KEY",
            "link_from_config"]
@@ -283,23 +285,7 @@ class NeighbourLink:
         self.dropped_counts: Counter[str] = Counter()
         self._peers: dict[int, _Peer] = {}
         if sock is None:
-            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
-            try:
-                if self.multicast is not None:
-                    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-                    if hasattr(socket, "SO_REUSEPORT"):
-                        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
-                    sock.bind(("0.0.0.0", self.multicast[1]))
-                    mreq = socket.inet_aton(self.multicast[0]) + socket.inet_aton(interface)
-                    sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, mreq)
-                    sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, int(ttl))
-                    sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
-                    sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton(interface))
-                else:
-                    sock.bind((bind[0], int(bind[1])))
-            except BaseException:
-                sock.close()
-                raise
+            sock = udp_socket(bind, multicast=self.multicast, interface=interface, ttl=ttl)
         sock.setblocking(False)
         self.sock = sock
 

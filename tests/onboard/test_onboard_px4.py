@@ -1,5 +1,5 @@
 """Tests of the companion's PX4 link (onboard/circumnav_onboard/px4.py) against the simulated
-test vehicle (onboard/circumnav_onboard/test_vehicle.py), over real loopback UDP sockets.
+test vehicle (circumnav_jax/sitl/test_vehicle.py), over real loopback UDP sockets.
 
 Most tests drive both ends with a fake clock (deterministic): a 10 Hz control tick (the
 runtime's dt = 0.1 s) sends this tick's setpoint, then the vehicle is serviced and integrated
@@ -495,10 +495,13 @@ def test_demo_cli_real_time_handshake():
     assert "armed in OFFBOARD" in out and "final: mode OFFBOARD armed True" in out, out
 
 
-def test_px4_modules_do_not_import_circumnav_jax():
-    code = ("import sys; sys.path.insert(0, sys.argv[1]); import circumnav_onboard.px4, "
-            "circumnav_jax.sitl.test_vehicle; "
-            "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('circumnav_jax', 'jax')); "
+@pytest.mark.parametrize("module,banned", [
+    ("circumnav_onboard.px4", ("circumnav_jax", "jax")),  # the flight package: nothing of the library
+    ("circumnav_jax.sitl.test_vehicle", ("jax",)),  # the test vehicle (in the library's sitl/): no JAX
+])
+def test_px4_modules_do_not_import_circumnav_jax(module, banned):
+    code = ("import sys; sys.path.insert(0, sys.argv[1]); import " + module + "; "
+            f"bad = sorted(m for m in sys.modules if m.split('.')[0] in {banned!r}); "
             "print(bad); sys.exit(1 if bad else 0)")
     r = subprocess.run([sys.executable, "-c", code, _ONBOARD], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stdout + r.stderr

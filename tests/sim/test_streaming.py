@@ -162,9 +162,10 @@ def test_circumnavigation_streaming_metrics_equal_the_record_based_ones():
     sc = Scenario(n_agents=3, n_steps=120, dt=0.1, burn_in_s=1.0, record_every=5)
     keys = trial_keys(jax.random.PRNGKey(5), 0, 3)
     mp = pytest.MonkeyPatch()
-    mp.setattr(cn, "STEADY_S", 2.0)
-    mp.setattr(cn, "HOLD_S", 1.0)
-    mp.setattr(cn, "REFORM_TOL_DEG", 25.0)
+    for mod in (cn, cn_trial):  # the study's face and the module whose trial reads them
+        mp.setattr(mod, "STEADY_S", 2.0)
+        mp.setattr(mod, "HOLD_S", 1.0)
+        mp.setattr(mod, "REFORM_TOL_DEG", 25.0)
     try:
         out = jax.jit(lambda k: cn.trial(k, params, c, sc, "ci_dkf"))(keys)
         full = jax.jit(lambda k: cl.simulate_closed_loop(k, sc, params, c))(keys)
