@@ -2,11 +2,11 @@
 
 What is written to ``DIR``:
 
-* ``init.jaxexport``, ``step_a.jaxexport``, ``step_b.jaxexport``, ``detect.jaxexport``: the functions of
+* ``init.jaxexport``, ``predict.jaxexport``, ``update.jaxexport``, ``detect.jaxexport``: the functions of
   :mod:`circumnav_jax.agent.functions` (the closed loop's own ``agent_predict``/``agent_update``
   and Algorithm 1), float64, platform ``cpu``, with every parameter (tuned gains included)
   folded in as constants;
-* ``manifest.json``: format ``circumnav-export/1``; n_agents, dt, the raw-UWB buffer size,
+* ``manifest.json``: format ``circumnav-export/2``; n_agents, dt, the raw-UWB buffer size,
   the x64 flag, jax and package versions, git commit, the parameters and their sha256
   (``param_hash``), the tuned file's sha256 when one was applied, and for every function its
   file, sha256 and calling convention.
@@ -16,7 +16,7 @@ dispatch on this CPU, more than the computation; so each function takes three pa
 vectors ``(f64, i32, b)`` (float64, int32, bool) and returns three. The manifest lists,
 per function and direction, every named leaf as ``[name, dtype, offset, shape]`` into the
 vector of its dtype (C order), so the runtime packs and unpacks with numpy views and never
-needs this package. The names are those of :func:`agent_step.layout`: the state is the
+needs this package. The names are those of :func:`~circumnav_jax.agent.packing.layout`: the state is the
 same prefix (``state_sizes``) of every function's vectors, and the message a packed record
 (``message_packing``), so a step moves a handful of slices.
 """
@@ -32,7 +32,7 @@ import jax
 import numpy as np
 
 from circumnav_jax import __version__
-from circumnav_jax.agent import functions as agent_step
+from circumnav_jax.agent.functions import agent_functions
 from circumnav_jax.estimation import event_triggered_dkf, relative_kf, stereo
 from circumnav_jax.agent.packing import DTYPES, pack, packing, unpack
 from circumnav_jax.numerics.provenance import git_commit
@@ -41,7 +41,7 @@ from circumnav_jax.sim.scenario import Params, default_params
 
 __all__ = ["FORMAT", "REL_FILTERS", "TARGET_FILTERS", "param_table", "export_agent"]
 
-FORMAT = "circumnav-export/1"
+FORMAT = "circumnav-export/2"
 REL_FILTERS = {"modified_kf": relative_kf.modified_kf, "classical_kf": relative_kf.classical_kf,
                "bias_compensated_kf": relative_kf.bias_compensated_kf}
 TARGET_FILTERS = {"ci_dkf": event_triggered_dkf.ci_dkf, "event_dkf": event_triggered_dkf.event_triggered_dkf,
@@ -94,13 +94,13 @@ def export_agent(out_dir: str, n_agents: int, params: Params | None = None, cl: 
         raise ValueError(f"unknown relative filter {rel_filter!r}; choose from {sorted(REL_FILTERS)}")
     if target_filter not in TARGET_FILTERS:
         raise ValueError(f"unknown target filter {target_filter!r}; choose from {sorted(TARGET_FILTERS)}")
-    fns = agent_step.agent_functions(n_agents, params, cl, dt=dt, uwb_samples=uwb_samples,
+    fns = agent_functions(n_agents, params, cl, dt=dt, uwb_samples=uwb_samples,
                                      uwb_reset_after=uwb_reset_after, rel_filter=REL_FILTERS[rel_filter](dt),
                                      dkf_filter=TARGET_FILTERS[target_filter](dt))
     lay = fns.layout
     st = [("state." + n, s, t) for n, s, t in lay.state]
-    sigs = {"init": (fns.init, lay.init_in, st), "step_a": (fns.step_a, lay.a_in, lay.a_out),
-            "step_b": (fns.step_b, lay.b_in, lay.b_out), "detect": (fns.detect, lay.detect_in, lay.detect_out)}
+    sigs = {"init": (fns.init, lay.init_in, st), "predict": (fns.predict, lay.predict_in, lay.predict_out),
+            "update": (fns.update, lay.update_in, lay.update_out), "detect": (fns.detect, lay.detect_in, lay.detect_out)}
     os.makedirs(out_dir, exist_ok=True)
     functions = {}
     for name, (fn, ins, outs) in sigs.items():

@@ -8,12 +8,12 @@ the raw-sample buffer) is here. Each control period Delta t has two phases, beca
 update needs the neighbours' messages of the same period (as in the simulator, where every
 message of step k is delivered within step k):
 
-* :func:`step_a` (at the period's deadline): Algorithm 1 on the raw UWB samples that
+* :func:`predict` (at the period's deadline): Algorithm 1 on the raw UWB samples that
   arrived during the period (a buffer of ``R`` rows, NaN where no sample; a NaN sample is a
   no-op of Algorithm 1), the range d_ij,k to each neighbour (NaN when no sample arrived
   from it this period: the relative filter then predicts only), the DKF prior
   (eq:predictDKF) and the message to broadcast;
-* :func:`step_b` (once the neighbours' messages of this period are in, or a collection
+* :func:`update` (once the neighbours' messages of this period are in, or a collection
   window has passed): relative filters (eq:relative_measurement_cov ... eq:correctKFM), the
   DKF update (eq:updateDKF), liveness by timeout, the oscillator, the formation controller
   u = s(U1, u1) + s(U2, u2) and the yaw controller.
@@ -56,12 +56,12 @@ __all__ = ["AgentFunctions", "agent_functions"]
 
 
 class AgentFunctions(NamedTuple):
-    """init, step_a, step_b, detect: dict -> dict functions on the named leaves of :func:`layout`."""
+    """init, predict, update, detect: dict -> dict functions on the named leaves of :func:`layout`."""
 
     layout: Layout
     init: object
-    step_a: object
-    step_b: object
+    predict: object
+    update: object
     detect: object
 
 
@@ -85,7 +85,7 @@ def agent_functions(n_agents: int, params, cl, *, dt: float = 0.1, uwb_samples: 
       DKF at the first stereo measurement or at the agent with 25 m^2 when the target is not
       seen, theta from the own bearing), except that the other agents' phases are unknown
       (age NEVER) until their first message.
-    step_a, step_b: the two phases of a period (module docstring).
+    predict, update: the two phases of a period (module docstring).
     detect(u_px, v_px, depth_m, psi): a detection (pixel, depth) to q_i0 with the camera model
       (:func:`stereo.pixel_to_relative_position`, eq:target_relative_pos; ``camera``: default
       :func:`stereo.default_camera`) and its covariance, the closed loop's stereo model
@@ -119,7 +119,7 @@ def agent_functions(n_agents: int, params, cl, *, dt: float = 0.1, uwb_samples: 
         uwb = uwb_preprocessing.UwbState(jnp.full((M,), jnp.nan), jnp.zeros((M,), jnp.int32))
         return _state_to(ag, uwb, "state.")
 
-    def step_a(d):
+    def predict(d):
         ag, uwb = _state_from(d, "state.")
         raw = d["uwb_raw"]
 
@@ -134,7 +134,7 @@ def agent_functions(n_agents: int, params, cl, *, dt: float = 0.1, uwb_samples: 
         out["msg.f64"], out["msg.i32"], _ = pack(_msg_to(msg), msg_pk)
         return out
 
-    def step_b(d):
+    def update(d):
         ag, uwb = _state_from(d, "state.")
         own = _msg_from(unpack((d["own.f64"], d["own.i32"], None), msg_pk))
         inbox = Inbox(d["received"], _msg_from(unpack((d["inbox.f64"], d["inbox.i32"], None), msg_pk, (M,))))
@@ -163,5 +163,5 @@ def agent_functions(n_agents: int, params, cl, *, dt: float = 0.1, uwb_samples: 
         return f
 
     return AgentFunctions(lay, typed(init, lay.init_in, [("state." + n, s, t) for n, s, t in lay.state]),
-                          typed(step_a, lay.a_in, lay.a_out), typed(step_b, lay.b_in, lay.b_out),
+                          typed(predict, lay.predict_in, lay.predict_out), typed(update, lay.update_in, lay.update_out),
                           typed(detect, lay.detect_in, lay.detect_out))

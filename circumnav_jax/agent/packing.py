@@ -31,10 +31,10 @@ class Layout(NamedTuple):
 
     state: list
     init_in: list
-    a_in: list
-    a_out: list
-    b_in: list
-    b_out: list
+    predict_in: list
+    predict_out: list
+    update_in: list
+    update_out: list
     message: list
     detect_in: list
     detect_out: list
@@ -108,15 +108,15 @@ def layout(n_agents: int, uwb_samples: int) -> Layout:
     idx = [("index", (), i)]
     init_in = idx + [("p_rel.x", (M,), f), ("p_rel.y", (M,), f), ("psi", (), f), ("q.x", (), f), ("q.y", (), f),
                      ("R_q.0", (), f), ("R_q.1", (), f), ("R_q.2", (), f)]
-    a_in = st + idx + [("uwb_raw", (R, M), f)] + meas
-    a_out = st + [("d", (M,), f)] + msg
-    b_in = st + idx + [("d", (M,), f)] + meas + [("own.f64", (msz[f],), f), ("own.i32", (msz[i],), i)]
-    b_in += [("received", (M,), "bool"), ("inbox.f64", (M, msz[f]), f), ("inbox.i32", (M, msz[i]), i)]
-    b_out = st + [("u.x", (), f), ("u.y", (), f), ("u_psi", (), f), ("u1.x", (), f), ("u1.y", (), f),
+    predict_in = st + idx + [("uwb_raw", (R, M), f)] + meas
+    predict_out = st + [("d", (M,), f)] + msg
+    update_in = st + idx + [("d", (M,), f)] + meas + [("own.f64", (msz[f],), f), ("own.i32", (msz[i],), i)]
+    update_in += [("received", (M,), "bool"), ("inbox.f64", (M, msz[f]), f), ("inbox.i32", (M, msz[i]), i)]
+    update_out = st + [("u.x", (), f), ("u.y", (), f), ("u_psi", (), f), ("u1.x", (), f), ("u1.y", (), f),
                   ("u2.x", (), f), ("u2.y", (), f), ("n_live", (), i), ("dkf_mode", (), i)]
     detect_in = [("u_px", (), f), ("v_px", (), f), ("depth_m", (), f), ("psi", (), f)]
     detect_out = [("q.x", (), f), ("q.y", (), f), ("R_q.0", (), f), ("R_q.1", (), f), ("R_q.2", (), f)]
-    return Layout(state, init_in, a_in, a_out, b_in, b_out, message, detect_in, detect_out)
+    return Layout(state, init_in, predict_in, predict_out, update_in, update_out, message, detect_in, detect_out)
 
 
 def _state_from(d, prefix=""):

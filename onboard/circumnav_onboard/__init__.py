@@ -8,7 +8,7 @@ Modules (no import cycles; pymavlink only under px4, which runtime imports lazil
 vehicle is flown):
   runtime: the real-time loop (``python -m circumnav_onboard.runtime CONFIG.json``): two
     phases per 10 Hz period on absolute deadlines, the flight log; :class:`Runtime`, main.
-  agent_core: one agent's loop logic without sockets (phases A/B, the failsafe decision).
+  agent_core: one agent's loop logic without sockets (the predict and update phases, the failsafe decision).
   runtime_config: RuntimeConfig, FailsafeConfig and the test-fault hooks.
   bench, replay: step latency and loop jitter on this computer; re-running a flight log.
   artifacts: loads the functions of ``circumnav export`` (sha256 and x64 checks, compiled

@@ -85,9 +85,9 @@ class AgentCore:
         self.last_cmd = None
         self.log_queue: list = []
         # offsets into the float64 vectors, looked up once
-        self._meas_idx_a = _f64_offsets(art.step_a.inputs, MEAS)
-        self._meas_idx_b = _f64_offsets(art.step_b.inputs, MEAS)
-        out_b = art.step_b.outputs  # the state prefix is the same in every function's vectors
+        self._meas_idx_a = _f64_offsets(art.predict.inputs, MEAS)
+        self._meas_idx_b = _f64_offsets(art.update.inputs, MEAS)
+        out_b = art.update.outputs  # the state prefix is the same in every function's vectors
         self._u_idx = _f64_offsets(out_b, ("state.u.x", "state.u.y"))
         self._psi_idx = int(_f64_offsets(out_b, ("state.psi",))[0])
         self._check_idx = _f64_offsets(out_b, ["state.theta"] + [f"state.dkf.{k}" for k in range(14)])
@@ -124,7 +124,7 @@ class AgentCore:
             return
         k = int(fields["step"])
         if current_tick is not None and k < current_tick:
-            self.counts["messages_late"] += 1  # its tick's phase B is done: lost, as in the simulator
+            self.counts["messages_late"] += 1  # its tick's update phase is done: lost, as in the simulator
             return
         f64 = np.where(fields["finite"] > 0.5, fields["msg_f64"], np.nan)
         i32 = np.round(fields["msg_i32"]).astype(np.int32)
@@ -200,7 +200,7 @@ class AgentCore:
     def phase_a(self, k: int, now: float, pos, psi: float, fresh: bool) -> dict | None:
         """Algorithm 1, the DKF prior and the message of tick k; returns the link fields (NaN
         entries sent as 0 with a finiteness flag)."""
-        f = self.art.step_a
+        f = self.art.predict
         meas = self._measurements(now, pos, psi, fresh)
         f.in_bufs[0][:self.Sf] = self.state_f
         f.in_bufs[1][:self.Si] = self.state_i
@@ -211,7 +211,7 @@ class AgentCore:
         self.raw[...] = np.nan
         self.n_raw[...] = 0
         out = f.run()
-        self._log("step_a", _vectors(f), {"k": k, "t": now})
+        self._log("predict", _vectors(f), {"k": k, "t": now})
         msg_f = np.array(out["msg.f64"])
         msg_i = np.array(out["msg.i32"])
         self._pending = (k, meas, np.array(out["d"]), msg_f, msg_i, f.out_bufs[0][:self.Sf].copy(),
@@ -223,7 +223,7 @@ class AgentCore:
     def phase_b(self, k: int, now: float, fresh_pos: bool, fresh_att: bool, flying: bool = True) -> Command:
         """Filters, liveness, oscillator and control of tick k with the messages in; the
         command to fly after the failsafe rules."""
-        f = self.art.step_b
+        f = self.art.update
         kk, meas, dist, msg_f, msg_i, sf, si = self._pending
         assert kk == k
         got = self.messages.pop(k, {})
@@ -252,7 +252,7 @@ class AgentCore:
                 self.last_target_t = now
         self.counts["received"] += len(got)
         out = f.run()
-        self._log("step_b", _vectors(f), {"k": k, "t": now})
+        self._log("update", _vectors(f), {"k": k, "t": now})
         u = np.array([out["u.x"], out["u.y"]], dtype=np.float64).reshape(2)
         u_psi = float(out["u_psi"])
         new_f = f.out_bufs[0][:self.Sf].copy()

@@ -1,6 +1,6 @@
 """Loading the exported step functions (``circumnav export``) on the companion computer.
 
-:func:`load_artifacts` reads ``manifest.json`` (format ``circumnav-export/1``), checks the
+:func:`load_artifacts` reads ``manifest.json`` (format ``circumnav-export/2``), checks the
 sha256 of every blob against it (a mismatch is refused: :class:`ArtifactError` naming the
 file, the expected and the actual hash), checks the x64 flag (the functions are float64:
 x64 is enabled here, at the runtime's entry, and a process where jax already runs without
@@ -28,9 +28,9 @@ import numpy as np
 
 __all__ = ["FORMAT", "ArtifactError", "PackedFunction", "Artifacts", "load_artifacts", "file_sha256"]
 
-FORMAT = "circumnav-export/1"
+FORMAT = "circumnav-export/2"
 DTYPES = ("float64", "int32", "bool")
-FUNCTIONS = ("init", "step_a", "step_b")  # required; "detect" (pixel detections to q_i0) when exported
+FUNCTIONS = ("init", "predict", "update")  # required; "detect" (pixel detections to q_i0) when exported
 
 
 class ArtifactError(RuntimeError):

@@ -4,14 +4,14 @@
 bench-onboard``, which exports first). Run it on the companion computer before a flight.
 
 What is measured: every agent of the exported swarm size runs its real per-agent code
-(:class:`.runtime.AgentCore`: the exported step_a and step_b, packing, checks, the
+(:class:`.runtime.AgentCore`: the exported predict and update, packing, checks, the
 flight-log copies) on a 10 Hz loop on absolute deadlines, as :class:`.runtime.Runtime` runs
 it, at SCHED_FIFO priority when allowed, with the agents hovering about a still target
 (exact ranges at 200 Hz, detections at 10 Hz, every message delivered). The agents run one
 after another in one process, so each agent's step is timed as on its own computer (not
 preempted by the others) but after the others have run (their code and data evict the
 caches, as a busy companion computer's other processes would). Reported per agent: step
-latency (phase A + phase B) p50/p99/max, and the loop's wake-up jitter (wake time minus
+latency (predict + update) p50/p99/max, and the loop's wake-up jitter (wake time minus
 deadline) p50/p99/max.
 
 Never imports ``circumnav_jax``.

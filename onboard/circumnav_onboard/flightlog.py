@@ -3,7 +3,7 @@
 Standard library + numpy only; never imports ``circumnav_jax``.
 
 The onboard runtime writes, each control step (dt = 0.1 s), one record per exported step
-function (kinds such as ``"step_a"``, ``"step_b"``) holding the named arrays that went in and
+function (kinds such as ``"predict"``, ``"update"``) holding the named arrays that went in and
 came out, plus ``"init"``/``"event"`` records as it likes; ``circumnav replay LOG`` re-runs the
 same step functions on the recorded inputs and compares with the recorded outputs bit for bit.
 So the log must be exact (the bytes of every array are stored as they are: float64 NaN

@@ -1,7 +1,7 @@
 """Replay of a flight log (``circumnav replay LOG``): the same step functions on the recorded inputs.
 
 The runtime logs every call of the exported functions as its packed input and output
-vectors (records ``init``, ``step_a``, ``step_b`` of :mod:`.flightlog`; the exact bits).
+vectors (records ``init``, ``predict``, ``update`` of :mod:`.flightlog`; the exact bits).
 :func:`replay` loads the artifacts the log names (its header holds their directory and the
 manifest's sha256: a different manifest is refused unless one is given explicitly), calls
 each function on each recorded input and compares the outputs bit for bit (NaN payloads
@@ -27,7 +27,7 @@ from .flightlog import read_flight_log
 
 __all__ = ["replay", "compare_variant"]
 
-FUNCS = ("init", "step_a", "step_b")
+FUNCS = ("init", "predict", "update")
 
 
 def _vecs(rec, direction):
@@ -86,7 +86,7 @@ def compare_variant(log_path: str, variant_dir: str, artifacts_dir: str | None =
         if base.manifest[key] != var.manifest[key]:
             raise ValueError(f"variant {variant_dir!r} differs in {key}: cannot replay it on this log")
     sf, si = base.manifest["state_sizes"]["float64"], base.manifest["state_sizes"]["int32"]
-    b_out = {n: o for n, t, o, s in base.step_b.outputs["fields"] if t == "float64"}
+    b_out = {n: o for n, t, o, s in base.update.outputs["fields"] if t == "float64"}
     ix = [b_out[n] for n in ("u.x", "u.y")]
     est = [b_out[n] for n in ("state.dkf.0", "state.dkf.1")]
     state = None
@@ -103,7 +103,7 @@ def compare_variant(log_path: str, variant_dir: str, artifacts_dir: str | None =
             vin[0][:sf], vin[1][:si] = state
         out = [np.asarray(v) for v in var.functions[rec.kind]._compiled(*vin)]
         state = (out[0][:sf].copy(), out[1][:si].copy())
-        if rec.kind == "step_b":
+        if rec.kind == "update":
             flown = _vecs(rec, "out")[0]
             du.append(out[0][ix] - flown[ix])
             dest.append(out[0][est] - flown[est])

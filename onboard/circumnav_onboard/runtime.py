@@ -17,11 +17,11 @@ One period (dt = 0.1 s) on absolute deadlines t_k = t0 + k dt:
 1. wake at t_k (the wake-up jitter is measured against t_k); drain the sockets: PX4
    telemetry, the sensor feed (UWB ranges go into the period's raw buffer as they come,
    detections keep the latest), neighbour messages;
-2. phase A (:func:`step_a`): Algorithm 1 on the buffered ranges, the DKF prior, the message;
+2. predict (:func:`predict`): Algorithm 1 on the buffered ranges, the DKF prior, the message;
    the message goes out on the neighbour link with its tick number k;
 3. collect the neighbours' messages of tick k until all live neighbours have spoken or
    ``collect_s`` has passed (a later one counts as lost, as a lost packet in the simulator);
-4. phase B (:func:`step_b`): filters, liveness, oscillator, formation and yaw control; the
+4. update (:func:`update`): filters, liveness, oscillator, formation and yaw control; the
    acceleration u becomes the setpoint v_sp = v + u dt with feed-forward a = u and the yaw
    psi + u_psi (:meth:`.px4.Px4Link.send_setpoint`, ENU -> NED at that edge only);
 5. sleep (in select on the sockets) until t_{k+1}; a period whose work ends after its

@@ -34,7 +34,7 @@ def exported(tmp_path_factory):
 
 def record_sequence(step, n_steps=40, seed=3):
     """Three agents circling a still target, driven by ``step`` (a dict -> dict function
-    triple init/step_a/step_b); returns every call's inputs and outputs in order. Noise,
+    triple init/predict/update); returns every call's inputs and outputs in order. Noise,
     missing UWB samples, lost packets and an occluded stretch make every branch run."""
     rng = np.random.default_rng(seed)
     lay = agent_step.layout(N, 40)
@@ -69,8 +69,8 @@ def record_sequence(step, n_steps=40, seed=3):
                   "R_q.1": np.float64(0.0), "R_q.2": np.float64(0.01)}
             d = {"state." + n: v for n, v in states[i].items()}
             d.update(index=np.int32(i), uwb_raw=raw, **ms)
-            out = step["step_a"](d)
-            calls.append(("step_a", d, out))
+            out = step["predict"](d)
+            calls.append(("predict", d, out))
             a_outs.append(out)
             meas.append(ms)
         for i in range(N):
@@ -81,8 +81,8 @@ def record_sequence(step, n_steps=40, seed=3):
             d["received"] = rx
             d["inbox.f64"] = np.stack([a_outs[j]["msg.f64"] for j in nbr[i]])
             d["inbox.i32"] = np.stack([a_outs[j]["msg.i32"] for j in nbr[i]])
-            out = step["step_b"](d)
-            calls.append(("step_b", d, out))
+            out = step["update"](d)
+            calls.append(("update", d, out))
             states[i] = {n[len("state."):]: v for n, v in out.items() if n.startswith("state.")}
         ang, p = ang_new, p_new
     assert lay.state  # the layout is what the recorded names come from
@@ -93,10 +93,10 @@ def test_exported_functions_match_library_functions(exported):
     """1e-12 in float64 (DESIGN: the onboard runtime flies exactly what was analysed); in
     practice the exported program is the same XLA computation, so the outputs agree bit for bit."""
     art = load_artifacts(exported, expected_agents=N)
-    assert art.warm and set(art.warmup_latency_ms) == {"init", "step_a", "step_b", "detect"}
+    assert art.warm and set(art.warmup_latency_ms) == {"init", "predict", "update", "detect"}
     lib = agent_step.agent_functions(N, default_params(), default_closed_loop_params(N), uwb_samples=40)
-    ref = {"init": jax.jit(lib.init), "step_a": jax.jit(lib.step_a), "step_b": jax.jit(lib.step_b)}
-    calls = record_sequence({n: getattr(art, n) for n in ("init", "step_a", "step_b")})
+    ref = {"init": jax.jit(lib.init), "predict": jax.jit(lib.predict), "update": jax.jit(lib.update)}
+    calls = record_sequence({n: getattr(art, n) for n in ("init", "predict", "update")})
     assert len(calls) == N + 40 * 2 * N
     worst = 0.0
     us = []
@@ -112,7 +112,7 @@ def test_exported_functions_match_library_functions(exported):
                 worst = max(worst, float(np.max(np.abs(a[fin] - b[fin]) / np.maximum(1.0, np.abs(b[fin])), initial=0)))
             else:
                 assert np.array_equal(a, b), (name, k)
-        if name == "step_b":
+        if name == "update":
             us.append(out["u.x"])
     assert worst <= 1e-12
     assert np.all(np.isfinite(us)) and np.std(us) > 0  # the controller did something
@@ -120,14 +120,14 @@ def test_exported_functions_match_library_functions(exported):
 
 def test_manifest_contents(exported):
     m = json.load(open(os.path.join(exported, "manifest.json")))
-    assert m["format"] == "circumnav-export/1" and m["x64"] is True and m["n_agents"] == N
+    assert m["format"] == "circumnav-export/2" and m["x64"] is True and m["n_agents"] == N
     assert m["jax_version"] == jax.__version__ and len(m["param_hash"]) == 64
     assert m["params"]["cl.control.kp"] == 1.5
-    for f in ("init", "step_a", "step_b", "detect"):
+    for f in ("init", "predict", "update", "detect"):
         assert len(m["functions"][f]["sha256"]) == 64
     # the state is the same prefix of every function's vectors
     sf = m["state_sizes"]["float64"]
-    for f in ("step_a", "step_b"):
+    for f in ("predict", "update"):
         for direction in ("inputs", "outputs"):
             names = [x[0] for x in m["functions"][f][direction]["fields"] if x[1] == "float64" and x[2] < sf]
             assert names and all(n.startswith("state.") for n in names)
@@ -143,9 +143,9 @@ def test_tuned_parameters_change_the_hash(tmp_path, exported):
 def test_altered_artifact_refused(tmp_path, exported):
     d = tmp_path / "a"
     shutil.copytree(exported, d)
-    blob = bytearray((d / "step_b.jaxexport").read_bytes())
+    blob = bytearray((d / "update.jaxexport").read_bytes())
     blob[len(blob) // 2] ^= 0x01
-    (d / "step_b.jaxexport").write_bytes(bytes(blob))
+    (d / "update.jaxexport").write_bytes(bytes(blob))
     with pytest.raises(ArtifactError, match="sha256.*does not match"):
         load_artifacts(str(d), warm_up=0)
 

@@ -51,7 +51,7 @@ def sample_records(n, rng, big=False):
             "img": rng.integers(0, 255, size=5, dtype=np.uint8),
             "f32": rng.normal(size=2).astype(np.float32),
         }
-        out.append((("step_a", "step_b", "event")[k % 3], arrays, {"k": k, "t_wall": 1000.0 + 0.1 * k}))
+        out.append((("predict", "update", "event")[k % 3], arrays, {"k": k, "t_wall": 1000.0 + 0.1 * k}))
     return out
 
 
@@ -93,7 +93,7 @@ def array_dicts(draw):
                             max_size=4))
 def test_round_trip_all_dtypes_and_shapes(tmp_path_factory, recs, meta):
     path = tmp_path_factory.getbasetemp() / f"rt{next(_counter)}.cnlog"
-    write_log(path, [("step_a", r, meta) for r in recs])
+    write_log(path, [("predict", r, meta) for r in recs])
     log = F.read_flight_log(path)
     assert (log.skipped_bytes, log.corrupt_records, log.truncated) == (0, 0, False)
     assert len(log.records) == len(recs)
@@ -136,8 +136,8 @@ def test_header_meta_and_index_fields(tmp_path):
     with F.FlightLogWriter(p, header) as w:
         assert not w.appended and w.header["nested"]["np"] == 0.5
         t0 = time.time()
-        w.write("step_a", {"x": 1.0}, {"k": np.int64(7), "nan": float("nan"), "v": np.array([1.0, 2.0])})
-        w.write("step_b", {}, None)
+        w.write("predict", {"x": 1.0}, {"k": np.int64(7), "nan": float("nan"), "v": np.array([1.0, 2.0])})
+        w.write("update", {}, None)
         assert w.records_written == 2 and w.bytes_written == os.path.getsize(p) - 20 - len(
             F._encode_json_mapping("header", header).encode())
     log = F.read_flight_log(p)
@@ -147,13 +147,13 @@ def test_header_meta_and_index_fields(tmp_path):
     assert a.meta["k"] == 7 and math.isnan(a.meta["nan"]) and a.meta["v"] == [1.0, 2.0]
     assert (a.seq, b.seq) == (0, 1) and abs(a.t_write - t0) < 60 and b.meta == {} and b.arrays == {}
     assert a.offset == 20 + len(F._encode_json_mapping("header", header).encode())
-    assert [r.kind for r in log.of_kind("step_b")] == ["step_b"]
+    assert [r.kind for r in log.of_kind("update")] == ["update"]
 
 
 def test_byte_layout_matches_docstring(tmp_path):
     p = tmp_path / "layout.cnlog"
     with F.FlightLogWriter(p, {"a": 1}) as w:
-        w.write("step_a", {"x": np.array([1.0, -2.0]), "i": np.int32(5)}, {"k": 1})
+        w.write("predict", {"x": np.array([1.0, -2.0]), "i": np.int32(5)}, {"k": 1})
     raw = p.read_bytes()
     import json
     import struct
@@ -164,7 +164,7 @@ def test_byte_layout_matches_docstring(tmp_path):
     assert (version, flags, json.loads(blob), zlib.crc32(blob)) == (1, 0, {"a": 1}, crc)
     r = raw[20 + n:]
     magic, kind, length, pcrc, hcrc = struct.unpack_from("<4s12sIII", r, 0)
-    assert magic == b"\xd3CNR" and kind == b"step_a".ljust(12, b"\0") and len(r) == 28 + length
+    assert magic == b"\xd3CNR" and kind == b"predict".ljust(12, b"\0") and len(r) == 28 + length
     assert zlib.crc32(r[:24]) == hcrc and zlib.crc32(r[28:]) == pcrc
     (j,) = struct.unpack_from("<I", r, 28)
     index = json.loads(r[32:32 + j])
@@ -383,20 +383,20 @@ def test_unstorable_values_name_the_field_and_write_nothing(tmp_path):
     with F.FlightLogWriter(p, {}) as w:
         size = os.path.getsize(p)
         cases = [
-            (TypeError, "'obj'", ("step_a", {"ok": 1.0, "obj": np.array([object()])}, None)),
-            (TypeError, "'s'", ("step_a", {"s": "text"}, None)),
-            (TypeError, "'none'", ("step_a", {"none": None}, None)),
-            (ValueError, "'ragged'", ("step_a", {"ragged": [[1.0], [2.0, 3.0]]}, None)),
-            (ValueError, "'big'", ("step_a", {"big": 2 ** 70}, None)),
-            (TypeError, "'rec'", ("step_a", {"rec": np.zeros(2, dtype=[("a", "f8")])}, None)),
-            (TypeError, "array name", ("step_a", {3: 1.0}, None)),
-            (TypeError, "meta field 'bad'", ("step_a", {}, {"k": 1, "bad": object()})),
-            (TypeError, "meta key", ("step_a", {}, {(1, 2): 1})),
+            (TypeError, "'obj'", ("predict", {"ok": 1.0, "obj": np.array([object()])}, None)),
+            (TypeError, "'s'", ("predict", {"s": "text"}, None)),
+            (TypeError, "'none'", ("predict", {"none": None}, None)),
+            (ValueError, "'ragged'", ("predict", {"ragged": [[1.0], [2.0, 3.0]]}, None)),
+            (ValueError, "'big'", ("predict", {"big": 2 ** 70}, None)),
+            (TypeError, "'rec'", ("predict", {"rec": np.zeros(2, dtype=[("a", "f8")])}, None)),
+            (TypeError, "array name", ("predict", {3: 1.0}, None)),
+            (TypeError, "meta field 'bad'", ("predict", {}, {"k": 1, "bad": object()})),
+            (TypeError, "meta key", ("predict", {}, {(1, 2): 1})),
             (ValueError, "kind", ("", {}, None)),
             (ValueError, "kind", ("a kind with spaces", {}, None)),
             (ValueError, "kind", ("much_too_long_kind", {}, None)),
             (TypeError, "kind", (7, {}, None)),
-            (TypeError, "arrays must be a mapping", ("step_a", [1.0], None)),
+            (TypeError, "arrays must be a mapping", ("predict", [1.0], None)),
         ]
         for exc, msg, args in cases:
             with pytest.raises(exc, match=msg):
@@ -406,7 +406,7 @@ def test_unstorable_values_name_the_field_and_write_nothing(tmp_path):
         F.FlightLogWriter(tmp_path / "h.cnlog", {"x": object()})
     assert not (tmp_path / "h.cnlog").exists()
     with pytest.raises(ValueError, match="closed"):
-        w.write("step_a", {})
+        w.write("predict", {})
 
 
 def test_one_os_write_per_record_and_fsync_every(tmp_path, monkeypatch):
@@ -417,7 +417,7 @@ def test_one_os_write_per_record_and_fsync_every(tmp_path, monkeypatch):
     monkeypatch.setattr(F.os, "write", lambda fd, b: writes.append(len(b)) or real_write(fd, b))
     monkeypatch.setattr(F.os, "fsync", lambda fd: syncs.append(fd) or real_fsync(fd))
     w.fsync_every = 3
-    sizes = [w.write("step_a", {"x": np.arange(k, dtype=np.float64)}) for k in range(7)]
+    sizes = [w.write("predict", {"x": np.arange(k, dtype=np.float64)}) for k in range(7)]
     assert writes == sizes and len(syncs) == 2
     w.close()
     assert len(syncs) == 3  # close fsyncs
@@ -430,7 +430,7 @@ def test_short_writes_are_completed(tmp_path, monkeypatch):
     p = tmp_path / "short.cnlog"
     w = F.FlightLogWriter(p, {})
     monkeypatch.setattr(F.os, "write", lambda fd, b: real_write(fd, bytes(b)[:max(1, len(b) // 3)]))
-    w.write("step_a", {"x": np.arange(100.0)})
+    w.write("predict", {"x": np.arange(100.0)})
     monkeypatch.undo()
     w.close()
     assert same(F.read_flight_log(p).records[0].arrays["x"], np.arange(100.0))
@@ -446,12 +446,12 @@ def test_write_cost_sixty_arrays(tmp_path):
     n = 300
     with F.FlightLogWriter(tmp_path / "perf.cnlog", {}) as w:
         for k in range(20):
-            w.write("step_a", arrays, {"k": k})
+            w.write("predict", arrays, {"k": k})
         t0 = time.perf_counter()
         for k in range(n):
-            w.write("step_a", arrays, {"k": k, "t_wall": time.time()})
+            w.write("predict", arrays, {"k": k, "t_wall": time.time()})
         us = (time.perf_counter() - t0) / n * 1e6
-        size = w.write("step_b", arrays, {"k": n})
+        size = w.write("update", arrays, {"k": n})
     print(f"\nflight log write: {us:.0f} us per record of {len(arrays)} arrays ({size} bytes)")
     assert us < 5000  # 2 x 5 ms would still be 10 % of a 100 ms step; measured ~0.1 ms
 

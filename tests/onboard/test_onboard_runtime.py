@@ -154,7 +154,7 @@ def test_frozen_neighbour_leaves_the_live_count(art):
             cores[i].add_detection(True, s.pos[i] - TARGET, [0.01, 0.0, 0.01], t)
         for i in range(2):
             cores[i].phase_b(k, t, True, True)
-        n_live.append(int(cores[0].art.step_b.out["n_live"]))
+        n_live.append(int(cores[0].art.update.out["n_live"]))
         s.k += 1
     assert n_live[0] == 3 and n_live[-1] == 2  # the 1 s timeout re-derives N (and G) as in the simulator
 

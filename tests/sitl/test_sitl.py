@@ -111,7 +111,7 @@ def test_replay_reproduces_the_logs_bit_for_bit(run):
         log = os.path.join(out, f"agent{a}.cnlog")
         res = replay(log)
         assert res["identical"], res["first_mismatches"]
-        assert res["calls"]["step_a"] >= 100 and res["calls"]["step_b"] >= 100 and res["calls"]["init"] == 1
+        assert res["calls"]["predict"] >= 100 and res["calls"]["update"] >= 100 and res["calls"]["init"] == 1
     lg = read_flight_log(os.path.join(out, "agent0.cnlog"))
     assert any(rec.kind == "event" and rec.meta["event"] == "non_finite" for rec in lg.records)
 
@@ -122,7 +122,7 @@ def test_replay_detects_an_altered_output(run, tmp_path):
 
     lg = read_flight_log(os.path.join(out, "agent1.cnlog"))
     path = str(tmp_path / "altered.cnlog")
-    target = [i for i, rec in enumerate(lg.records) if rec.kind == "step_b"][50]
+    target = [i for i, rec in enumerate(lg.records) if rec.kind == "update"][50]
     with FlightLogWriter(path, lg.header) as w:
         for i, rec in enumerate(lg.records):
             arrays = dict(rec.arrays)
