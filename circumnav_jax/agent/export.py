@@ -33,11 +33,10 @@ import numpy as np
 
 from circumnav_jax import __version__
 from circumnav_jax.agent.functions import agent_functions
-from circumnav_jax.estimation import event_triggered_dkf, relative_kf, stereo
 from circumnav_jax.agent.packing import DTYPES, pack, packing, unpack
+from circumnav_jax.agent.tuned_file import apply_tuned
+from circumnav_jax.estimation import event_triggered_dkf, relative_kf, stereo
 from circumnav_jax.numerics.provenance import git_commit
-from circumnav_jax.sim.closed_loop import ClosedLoopParams, default_closed_loop_params
-from circumnav_jax.sim.scenario import Params, default_params
 
 __all__ = ["FORMAT", "REL_FILTERS", "TARGET_FILTERS", "param_table", "export_agent"]
 
@@ -48,7 +47,7 @@ TARGET_FILTERS = {"ci_dkf": event_triggered_dkf.ci_dkf, "event_dkf": event_trigg
                   "always_fuse_dkf": event_triggered_dkf.always_fuse_dkf, "local_kf": event_triggered_dkf.local_kf}
 
 
-def param_table(params: Params, cl: ClosedLoopParams) -> dict:
+def param_table(params, cl) -> dict:
     """Every parameter leaf by its path (e.g. ``cl.control.kp``) as a nested list of floats."""
     out = {}
     for prefix, tree in (("params", params), ("cl", cl)):
@@ -63,14 +62,18 @@ def _sha256(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
-def export_agent(out_dir: str, n_agents: int, params: Params | None = None, cl: ClosedLoopParams | None = None, *,
+def export_agent(out_dir: str, n_agents: int, params, cl, *,
                  dt: float = 0.1, uwb_rate_hz: float = 200.0, uwb_samples: int | None = None,
                  uwb_reset_after: int = 20, tuned: dict | None = None, tuned_path: str | None = None,
                  rel_filter: str = "modified_kf", target_filter: str = "ci_dkf") -> dict:
     """Export the per-agent functions of an ``n_agents`` swarm to ``out_dir``; returns the manifest.
 
     Needs x64 (the functions are float64): call after ``jax.config.update("jax_enable_x64", True)``.
-    ``tuned`` (from :func:`tuning.load_tuned`) is applied to the defaults first.
+    ``params`` and ``cl``: what flies, as :class:`circumnav_jax.sim.scenario.Params` and
+    :class:`circumnav_jax.sim.closed_loop.ClosedLoopParams` (their defaults: ``default_params()``,
+    ``default_closed_loop_params(n_agents, dt)``; every leaf is written to the manifest; the
+    fields read are those of :func:`~circumnav_jax.agent.functions.agent_functions`).
+    ``tuned`` (from :func:`~circumnav_jax.agent.tuned_file.load_tuned`) is applied to them first.
     ``uwb_samples``: rows of the raw-range buffer per period (default 2 x rate x dt, so a
     period may carry up to twice the nominal sample count; extra samples are dropped and
     counted by the runtime).
@@ -83,10 +86,7 @@ def export_agent(out_dir: str, n_agents: int, params: Params | None = None, cl: 
                            "(jax.config.update('jax_enable_x64', True)); the CLI does this")
     if n_agents < 2:
         raise ValueError(f"--agents must be at least 2 (got {n_agents})")
-    params = default_params() if params is None else params
-    cl = default_closed_loop_params(n_agents, dt) if cl is None else cl
     if tuned is not None:
-        from circumnav_jax.experiment.tuning import apply_tuned
         params, cl = apply_tuned(tuned, params, cl)
     nominal = int(round(uwb_rate_hz * dt))
     uwb_samples = uwb_samples or 2 * nominal

@@ -98,6 +98,8 @@ def run_sitl(n_agents: int = 3, duration_s: float = 60.0, *, fail_slot: int | No
     settings for every agent; ``forge_at_s``: at that time an unsigned packet and one signed
     with a wrong key, both claiming to be agent 1, are sent to agent 0's link port."""
     from circumnav_jax.agent.export import export_agent
+    from circumnav_jax.sim.closed_loop import default_closed_loop_params
+    from circumnav_jax.sim.scenario import default_params
     from circumnav_jax.sitl.scoring import plot_sitl, sitl_metrics
     from circumnav_jax.sitl.world_models import initial_poses
 
@@ -112,10 +114,11 @@ def run_sitl(n_agents: int = 3, duration_s: float = 60.0, *, fail_slot: int | No
     t_start = time.time()
     tuned = None
     if tuned_path:
-        from circumnav_jax.experiment.tuning import load_tuned
+        from circumnav_jax.agent.tuned_file import load_tuned
         tuned = load_tuned(tuned_path)
     art_dir = os.path.join(out_dir, "artifacts")
-    manifest = export_agent(art_dir, n_agents, tuned=tuned, tuned_path=tuned_path)
+    manifest = export_agent(art_dir, n_agents, default_params(), default_closed_loop_params(n_agents),
+                            tuned=tuned, tuned_path=tuned_path)
     ports = free_udp_ports(3 * n_agents)
     mav, feed, lnk = ports[:n_agents], ports[n_agents:2 * n_agents], ports[2 * n_agents:]
     key = secrets.token_hex(32)

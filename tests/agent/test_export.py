@@ -28,7 +28,7 @@ N = 3
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
     d = str(tmp_path_factory.mktemp("artifacts"))
-    export_agent(d, N)
+    export_agent(d, N, default_params(), default_closed_loop_params(N))
     return d
 
 
@@ -135,7 +135,7 @@ def test_manifest_contents(exported):
 
 def test_tuned_parameters_change_the_hash(tmp_path, exported):
     tuned = {"format": "circumnav-tuned/1", "values": {"kp": 3.0}}
-    m = export_agent(str(tmp_path), N, tuned=tuned)
+    m = export_agent(str(tmp_path), N, default_params(), default_closed_loop_params(N), tuned=tuned)
     base = json.load(open(os.path.join(exported, "manifest.json")))
     assert m["param_hash"] != base["param_hash"] and m["params"]["cl.control.kp"] == 3.0
 

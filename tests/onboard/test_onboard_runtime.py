@@ -14,6 +14,8 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 from circumnav_jax.agent.export import export_agent  # noqa: E402
+from circumnav_jax.sim.closed_loop import default_closed_loop_params  # noqa: E402
+from circumnav_jax.sim.scenario import default_params  # noqa: E402
 from circumnav_onboard.artifacts import load_artifacts  # noqa: E402
 from circumnav_onboard.runtime import FORMATION, HOLD, SEARCH, AgentCore, FailsafeConfig, RuntimeConfig  # noqa: E402
 
@@ -25,7 +27,7 @@ TARGET = np.array([10.0, 0.0])
 @pytest.fixture(scope="module")
 def art(tmp_path_factory):
     d = str(tmp_path_factory.mktemp("art"))
-    export_agent(d, N)
+    export_agent(d, N, default_params(), default_closed_loop_params(N))
     return load_artifacts(d, warm_up=2)
 
 

@@ -137,9 +137,11 @@ def test_replay_detects_an_altered_output(run, tmp_path):
 def test_replay_with_another_filter(run, tmp_path):
     _, out = run
     from circumnav_jax.agent.export import export_agent
+    from circumnav_jax.sim.closed_loop import default_closed_loop_params
+    from circumnav_jax.sim.scenario import default_params
 
     var = str(tmp_path / "kf")
-    export_agent(var, 3, rel_filter="classical_kf")
+    export_agent(var, 3, default_params(), default_closed_loop_params(3), rel_filter="classical_kf")
     v = compare_variant(os.path.join(out, "agent0.cnlog"), var)
     assert v["steps"] >= 100 and v["variant_filters"][0] == "classical_kf"
     assert np.isfinite(v["u_rms_diff"]) and v["u_rms_diff"] > 0
