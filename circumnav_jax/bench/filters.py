@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from circumnav_jax.reference import numpy_filters as numpy_reference
+from circumnav_jax.reference import numpy_filters
 from circumnav_jax.estimation.filter_registry import make_filter, run_filter_batch
 from circumnav_jax.sim.scenario import Scenario, default_params
 from circumnav_jax.sim.two_quadrotor import simulate_circle_pair
@@ -94,8 +94,8 @@ def run(trials: int = 8192, steps: int = 900, numpy_trials: int | None = None, n
 
     np_inputs = jax.tree_util.tree_map(lambda a: np.asarray(a)[:numpy_trials, :numpy_steps], inputs)
     np_params = jax.tree_util.tree_map(np.asarray, params.filt)
-    numpy_reference.run_numpy_filter(method, np_params, np_inputs)  # warm caches
-    t_np, ts_np = _median_time(lambda: numpy_reference.run_numpy_filter(method, np_params, np_inputs),
+    numpy_filters.run_numpy_filter(method, np_params, np_inputs)  # warm caches
+    t_np, ts_np = _median_time(lambda: numpy_filters.run_numpy_filter(method, np_params, np_inputs),
                                max(3, repeats // 2))
 
     # yardstick from the issue: a plain constant-H KF of the same size (4 states, 3

@@ -37,7 +37,7 @@ from circumnav_jax.estimation import uwb_preprocessing
 from circumnav_jax.estimation.event_triggered_dkf import DkfParams, TargetFilter, ci_dkf
 from circumnav_jax.estimation.relative_kf import RelativeFilter, modified_kf
 from circumnav_jax.numerics import adjoint
-from circumnav_jax.numerics import random_streams as rs
+from circumnav_jax.numerics import random_streams
 from circumnav_jax.numerics.angles import wrap_angle
 from circumnav_jax.sim import visibility
 from circumnav_jax.sim.open_loop import StereoParams
@@ -187,12 +187,12 @@ def draw_step_noise(key, k, scenario: Scenario, params: Params):
     S = jnp.shape(key[0])
     sizes = (2 * N, 2, L * R, 2 * N, 2 * N)
     n_norm = sum(sizes) + sum(sizes) % 2
-    wd = rs.words(key, k, n_norm + L * R + N * M)
-    z = rs.normals(wd[:n_norm], dtype)
+    wd = random_streams.words(key, k, n_norm + L * R + N * M)
+    z = random_streams.normals(wd[:n_norm], dtype)
     parts = jnp.split(z[:sum(sizes)], np.cumsum(sizes)[:-1])
-    outlier = rs.bernoulli_uniform(wd[n_norm:n_norm + L * R], n.uwb_outlier_prob, n.uwb_outlier_low,
+    outlier = random_streams.bernoulli_uniform(wd[n_norm:n_norm + L * R], n.uwb_outlier_prob, n.uwb_outlier_low,
                                    n.uwb_outlier_high, dtype)
-    loss = rs.uniforms(wd[n_norm + L * R:], dtype)
+    loss = random_streams.uniforms(wd[n_norm + L * R:], dtype)
     return (parts[0].reshape((N, 2) + S), parts[1], parts[2].reshape((L, R) + S), outlier.reshape((L, R) + S),
             parts[3].reshape((N, 2) + S), parts[4].reshape((N, 2) + S), loss.reshape((N, M) + S))
 
@@ -201,7 +201,7 @@ def _initial_noise(key, scenario: Scenario, dtype):
     """(stereo at k = 0 (N, 2), initial relative-estimate error (N, M, 2)), + S: stream 1."""
     N, _, _, M = _sizes(scenario)
     S = jnp.shape(key[0])
-    z = rs.normals(rs.words(key, 0, 2 * N + 2 * N * M, stream=1), dtype)
+    z = random_streams.normals(random_streams.words(key, 0, 2 * N + 2 * N * M, stream=1), dtype)
     return z[:2 * N].reshape((N, 2) + S), z[2 * N:].reshape((N, M, 2) + S)
 
 
@@ -209,7 +209,7 @@ def draw_loop_noise(key, scenario: Scenario, params: Params) -> LoopNoise:
     """All of one trial's random numbers at once: exactly those :func:`simulate_closed_loop`
     draws step by step (O(T) memory; for oracles and tests)."""
     dtype = jnp.asarray(params.traj.radius).dtype
-    kw = rs.key_words(key)
+    kw = random_streams.key_words(key)
     st0, rel0 = _initial_noise(kw, scenario, dtype)
     w, w0, g, o, mu, st, loss = jax.vmap(lambda k: draw_step_noise(kw, k, scenario, params))(
         jnp.arange(scenario.n_steps))
@@ -249,7 +249,7 @@ def simulate_closed_loop(key, scenario: Scenario, params: Params, cl: ClosedLoop
     batch of keys every output has a leading axis B.
     """
     dtype = jnp.asarray(params.traj.radius).dtype
-    kw = rs.key_words(key)
+    kw = random_streams.key_words(key)
     first = _initial_noise(kw, scenario, dtype)
 
     def block_noise(kb):  # the noise of a block of steps, drawn at once (one vectorised pass)

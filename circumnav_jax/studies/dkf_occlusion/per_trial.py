@@ -16,7 +16,8 @@ from circumnav_jax.estimation.event_triggered_dkf import (
 from circumnav_jax.estimation.network_estimation import relative_inputs, relative_step, target_step
 from circumnav_jax.estimation.relative_kf import modified_kf
 from circumnav_jax.experiment import metrics
-from circumnav_jax.sim.open_loop import OpenLoopParams, link_table, neighbour_table, simulate_open_loop
+from circumnav_jax.sim.open_loop import OpenLoopParams, simulate_open_loop
+from circumnav_jax.agent.topology import link_table, neighbour_table
 from circumnav_jax.sim.scenario import Params, Scenario
 from circumnav_jax.studies.dkf_occlusion.setup import ALL, FACTORIES, GROUPS, SINCE_BIN_S, SINCE_BINS, TRUE_REL_VAR
 
