@@ -23,14 +23,28 @@ __all__ = ["agent_predict", "agent_update"]
 
 
 def _slot(table, index):
-    """A bool mask over the table's first axis (all agents): True at each agent's own slot."""
+    """A bool mask over the table's first axis (all agents): True at each agent's own slot.
+
+    Args:
+      table: (N,) + ... array (only its first axis length is read).
+      index: int, () or an array of shape I (each agent's own slot).
+    Returns:
+      (N,) + I bool.
+    """
     n = table.shape[0]
     idx = jnp.arange(n).reshape((n,) + (1,) * jnp.ndim(index))
     return idx == index
 
 
 def _pick(table, idx):
-    """table[idx] along the first axis for an index array idx ((M,) + A): one-hot sums (elementwise)."""
+    """table[idx] along the first axis for an index array idx ((M,) + A): one-hot sums (elementwise).
+
+    Args:
+      table: (N,) + A array (bool tables are or-ed instead of summed).
+      idx: (M,) + A int slots in [0, N).
+    Returns:
+      (M,) + A, table[idx[m], ...] elementwise.
+    """
     out = None
     for t in range(table.shape[0]):
         term = jnp.where(idx == t, table[t], jnp.zeros((), table.dtype))
@@ -39,7 +53,22 @@ def _pick(table, idx):
 
 
 def agent_predict(state: AgentState, meas: OwnMeasurements, index, dkf_filter: TargetFilter, dkfp: DkfParams):
-    """Step 3 for agent i: the DKF prior (eq:predictDKF) and the message it broadcasts."""
+    """Step 3 for agent i: the DKF prior (eq:predictDKF) and the message it broadcasts.
+
+    Shapes as in :mod:`circumnav_jax.agent.messages` (A: () onboard, (N,) + S in the simulator).
+
+    Args:
+      state: :class:`AgentState` of step k-1 (``dkf``: 14 leaves A, ``u``: pair A in m/s^2,
+        ``theta`` A rad, ``phase_table`` / ``phase_age`` (N,) + A).
+      meas: :class:`OwnMeasurements` of step k; ``delta``, ``q`` and ``R_q`` are put in the message.
+      index: the agent's own slot in the (N,) tables, an int (or int array) broadcast with A.
+      dkf_filter: :class:`TargetFilter` with its ``flat`` form.
+      dkfp: :class:`DkfParams`.
+    Returns:
+      (prior: 14 leaves of shape A, xbar^i_i0 and P^-_i0 (m, m/s; upper triangle);
+      :class:`Message` to broadcast, with the own slot of the phase table set to theta_i
+      (age 0) and the others aged one step).
+    """
     prior = dkf_filter.flat.predict(state.dkf, state.u, dkfp)
     own = _slot(state.phase_table, index)
     msg = Message(theta=state.theta, u_prev=state.u, delta=meas.delta, prior=prior, q=meas.q, R_q=meas.R_q,
@@ -69,6 +98,30 @@ def agent_update(state: AgentState, prior, meas: OwnMeasurements, inbox: Inbox, 
     Reverse mode: :func:`adjoint.barrier` at the relative filters' and the DKF's outputs,
     the DKF prior, the neighbours' phases and the command (a no-op for the values; folded
     away when the control parameters are constants).
+
+    Shapes as in :mod:`circumnav_jax.agent.messages`: A is () onboard, (N,) + S in the
+    simulator; M = N - 1 neighbour slots.
+
+    Args:
+      state: :class:`AgentState` of step k-1 (``rel`` 16 leaves (M,) + A, ``u`` pair A m/s^2, ...).
+      prior: 14 leaves of shape A, the own DKF prior from :func:`agent_predict`.
+      meas: :class:`OwnMeasurements` of step k (``d`` (M,) + A m, ``delta`` pair A m,
+        ``psi`` A rad, ``q`` pair A m, ``R_q`` 3 leaves A m^2).
+      inbox: :class:`Inbox`: ``received`` (M,) + A bool, ``msg`` leaves (M,) + their shape.
+      index: the agent's own slot in the (N,) tables, an int (or int array) broadcast with A.
+      nbr_row: (M,) + A int, the table slots of its M neighbours.
+      rel_filter: :class:`RelativeFilter` with its ``flat`` form (eq:predictKFM, eq:correctKFM).
+      dkf_filter: :class:`TargetFilter` with its ``flat`` form (eq:updateDKF).
+      filt_params: :class:`RelFilterParams` of the relative filters.
+      dkfp: :class:`DkfParams`.
+      cp: :class:`ControlParams` (eq:oscillator, eq:formationtrackingcontrol, eq:yawcontrol).
+      timeout_steps: int (or int array broadcast with A), liveness timeout in steps.
+      dt: filter period (s).
+      sharpness: None or the smooth saturation's p (a scalar).
+      running: None, or A bool (simulation only).
+    Returns:
+      (the new :class:`AgentState`; :class:`AgentCommand` with u, u1, u2 pairs of shape A
+      (m/s^2), u_psi A (rad per step), n_live A int, dkf_mode A int32).
     """
     one = adjoint.runtime_one(cp.rho)
     rx = inbox.received

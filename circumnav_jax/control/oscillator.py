@@ -22,22 +22,49 @@ __all__ = ["oscillator_gains", "oscillator_step"]
 
 
 def oscillator_gains(n_live, n_max: int, g):
-    """G (n_max,): g for harmonics 1 <= l <= floor(n_live / 2), else 0 (n_live may be traced)."""
+    """G (n_max,): g for harmonics 1 <= l <= floor(n_live / 2), else 0 (n_live may be traced).
+
+    Args:
+      n_live: () int, live agents N including i (a traced value is fine; an array
+        broadcasts against the trailing axis (n_max,) by NumPy rules).
+      n_max: the number of harmonics l = 1..n_max, a Python int (static).
+      g: () coupling gain (rad/s), :attr:`ControlParams.g`.
+    Returns:
+      (n_max,) the gains G_l of eq:oscillator (rad/s; g or 0).
+    """
     return _gain(jnp.arange(1, n_max + 1), n_live, g)
 
 
 def _gain(l, n_live, g):
-    """G_l: g for harmonic l <= floor(n_live / 2), else 0 (broadcasting)."""
+    """G_l: g for harmonic l <= floor(n_live / 2), else 0 (broadcasting).
+
+    Args:
+      l: harmonic index (int, or an int array); n_live: live agents (int, any shape);
+      g: gain (rad/s); all three broadcast together.
+    Returns:
+      G_l of the broadcast shape (rad/s).
+    """
     return jnp.where(l <= n_live // 2, g, 0.0)
 
 
 def oscillator_step(theta_i, theta_j, alive_j, n_live, params: ControlParams, dt: float):
     """eq:oscillator for agent i.
 
+    Harmonics l = 1..M+1 (N = M + 1 slots), G_l from :func:`_gain` for the current ``n_live``.
+
+    Any trailing batch shape A works (A = () for one agent): theta_i, n_live of shape A,
+    theta_j, alive_j (M,) + A.
+
     Args:
-      theta_i: own phase; theta_j: (M,) neighbours' phases (as received or predicted);
-      alive_j: (M,) bool, neighbour counted as live; n_live: live agents including i.
-      Any trailing batch shape A works: theta_i, n_live of shape A, theta_j, alive_j (M,) + A.
+      theta_i: A, own phase theta_i,k (rad).
+      theta_j: (M,) + A, neighbours' phases (as received or predicted; rad, any branch).
+      alive_j: (M,) + A bool, neighbour counted as live (a dead slot adds nothing).
+      n_live: A int >= 1, live agents including i (the N of eq:oscillator; the coupling is
+        divided by l N).
+      params: :class:`ControlParams`; reads g (rad/s) and period (s).
+      dt: filter period Delta t (s); Delta_theta = 2 pi dt / period.
+    Returns:
+      theta_i,k+1: A, wrapped to (-pi, pi] (rad).
     """
     n_max = theta_j.shape[0] + 1
     # sin(l d), d = theta_i - theta_j, from the phases' sin and cos (those of the desired

@@ -19,20 +19,38 @@ __all__ = ["CentralState", "CentralInfo", "init", "step", "relative_estimate"]
 
 
 class CentralState(NamedTuple):
-    """x: target state estimate [p_0, v_0] (4,); P (4, 4)."""
+    """x: target state estimate [p_0, v_0] (4,); P (4, 4).
+
+    Attributes:
+      x: (4,) target state estimate xhat_0 = [p_0, v_0] in the global frame (m, m/s).
+      P: (4, 4) its covariance.
+    """
 
     x: jnp.ndarray
     P: jnp.ndarray
 
 
 class CentralInfo(NamedTuple):
-    """n_used: visible measurements fused; updated: at least one."""
+    """n_used: visible measurements fused; updated: at least one.
+
+    Attributes:
+      n_used: () int32, visible measurements fused this step.
+      updated: () bool, at least one.
+    """
 
     n_used: jnp.ndarray
     updated: jnp.ndarray
 
 
 def init(x0, P0) -> CentralState:
+    """The oracle's initial state.
+
+    Args:
+      x0: (4,) initial target state [p_0, v_0] (m, m/s).
+      P0: (4, 4) its covariance.
+    Returns:
+      :class:`CentralState` (x0, P0) as JAX arrays.
+    """
     return CentralState(jnp.asarray(x0), jnp.asarray(P0))
 
 
@@ -40,10 +58,14 @@ def step(state: CentralState, q_all, R_all, p_true, q_diag, dt: float):
     """Predict (eq:dynamic_target, no input) and fuse every finite q_i0 (N, 2) in information form.
 
     Args:
-      q_all: (N, 2) stereo measurements, NaN when not visible.
-      R_all: (N, 2, 2) their covariances.
-      p_true: (N, 2) true quadrotor positions (the oracle's privilege).
-      q_diag: (4,) diagonal of Q_0.
+      state: :class:`CentralState` of step k-1 (x (4,), P (4, 4)).
+      q_all: (N, 2) stereo measurements, NaN when not visible (m).
+      R_all: (N, 2, 2) their covariances (m^2).
+      p_true: (N, 2) true quadrotor positions (the oracle's privilege) (m).
+      q_diag: (4,) diagonal of Q_0 (m^2, m^2, m^2/s^2, m^2/s^2 per step).
+      dt: filter period (s) of the double integrator A = [[I, dt I], [0, I]].
+    Returns:
+      (:class:`CentralState` of step k, x (4,), P (4, 4); :class:`CentralInfo` n_used (), updated ()).
     """
     dtype = state.x.dtype
     I, Z = jnp.eye(2, dtype=dtype), jnp.zeros((2, 2), dtype)
@@ -63,5 +85,12 @@ def step(state: CentralState, q_all, R_all, p_true, q_diag, dt: float):
 
 
 def relative_estimate(state: CentralState, x_true_i):
-    """Agent i's x_i0 = x_i - x_0 from the oracle's target estimate and the true x_i (4,)."""
+    """Agent i's x_i0 = x_i - x_0 from the oracle's target estimate and the true x_i (4,).
+
+    Args:
+      state: :class:`CentralState` (x (4,)).
+      x_true_i: (4,) true [p_i, v_i] (m, m/s); (N, 4) for every agent at once (broadcast).
+    Returns:
+      x_i0 of the shape of ``x_true_i`` (m, m/s).
+    """
     return x_true_i - state.x

@@ -38,7 +38,7 @@ from typing import Callable, NamedTuple
 
 import jax.numpy as jnp
 
-from circumnav_jax.numerics import adjoint, smallmat as sm
+from circumnav_jax.numerics import adjoint, smallmat
 
 __all__ = ["DkfParams", "DkfState", "DkfNeighbours", "DkfInputs", "DkfInfo", "TargetFilter",
            "MODE_DIRECT", "MODE_INDIRECT", "MODE_CONSENSUS_ONLY", "MODE_PREDICT_ONLY",
@@ -56,14 +56,32 @@ MODE_PREDICT_ONLY = 3
 
 
 class DkfParams(NamedTuple):
-    """q: diagonal of Q_i0 (4,); epsilon: consensus gain in (0, 1)."""
+    """q: diagonal of Q_i0 (4,); epsilon: consensus gain in (0, 1).
+
+    Broadcast, not vmapped, by every caller (one set for all agents and trials).
+
+    Attributes:
+      q: (4,) diagonal of Q_i0 (eq:relative_dynamic_uav_target, eq:predictDKF), process noise of
+        x_i0 = [p_i0, v_i0] per step (m^2, m^2, m^2/s^2, m^2/s^2).
+      epsilon: () consensus gain epsilon of eq:updateDKF, in (0, 1) (dimensionless; unused by
+        the "ci" and "local" modes).
+    """
 
     q: jnp.ndarray
     epsilon: jnp.ndarray
 
 
 class DkfState(NamedTuple):
-    """x: posterior xhat^i_i0 (4,); P: P^+_i0 (4, 4)."""
+    """x: posterior xhat^i_i0 (4,); P: P^+_i0 (4, 4).
+
+    Shapes for one agent; a batch adds the same leading axes (e.g. (N,) in
+    :func:`~circumnav_jax.estimation.network_estimation.target_step`). A prior (the output of
+    ``predict``) has the same layout: xbar^i_i0, P^-_i0.
+
+    Attributes:
+      x: (4,) xhat^i_i0 = [p_i - p_0, v_i - v_0] (m, m, m/s, m/s).
+      P: (4, 4) P^+_i0 (symmetric; m^2 / m^2/s / m^2/s^2 blocks).
+    """
 
     x: jnp.ndarray
     P: jnp.ndarray
@@ -77,6 +95,15 @@ class DkfNeighbours(NamedTuple):
     R_q: Sigma^j_j0,q (2, 2).
     x_prior, P_prior: j's prior xbar^j_j0 (4,) and P^-_j0 (4, 4) of this step.
     x_rel, P_rel: i's relative-filter estimate xhat_ij (4,) and P^+_ij (4, 4).
+
+    Attributes (M: neighbour slots of agent i, padded; the shapes below are per agent):
+      mask: (M,) bool, j's message arrived this step (False also for padding).
+      q: (M, 2) q_j0 (eq:direct_measure as measured by j; m), NaN when j does not see the target.
+      R_q: (M, 2, 2) Sigma^j_j0,q (m^2).
+      x_prior: (M, 4) j's prior xbar^j_j0 (eq:predictDKF; m, m/s).
+      P_prior: (M, 4, 4) j's P^-_j0.
+      x_rel: (M, 4) i's relative-filter estimate xhat_ij = [p_ij, v_ij] (m, m/s).
+      P_rel: (M, 4, 4) its P^+_ij.
     """
 
     mask: jnp.ndarray
@@ -89,7 +116,13 @@ class DkfNeighbours(NamedTuple):
 
 
 class DkfInputs(NamedTuple):
-    """q: own q_i0 (2,) (NaN when not visible); R_q: Sigma^i_i0,q (2, 2); u_prev: u_i,k-1 (2,)."""
+    """q: own q_i0 (2,) (NaN when not visible); R_q: Sigma^i_i0,q (2, 2); u_prev: u_i,k-1 (2,).
+
+    Attributes (per agent; a batch adds leading axes):
+      q: (2,) own stereo measurement q_i0 = p_i - p_0 (eq:direct_measure; m), NaN when not visible.
+      R_q: (2, 2) its covariance Sigma^i_i0,q (m^2).
+      u_prev: (2,) own control u_i,k-1 = u_i0,k-1 (m/s^2), read by ``step`` only.
+    """
 
     q: jnp.ndarray
     R_q: jnp.ndarray
@@ -97,7 +130,15 @@ class DkfInputs(NamedTuple):
 
 
 class DkfInfo(NamedTuple):
-    """mode: MODE_*; n_indirect: visible neighbours used; innovation z - C xbar (2,), S (2, 2), nis."""
+    """mode: MODE_*; n_indirect: visible neighbours used; innovation z - C xbar (2,), S (2, 2), nis.
+
+    Attributes (per agent; a batch adds leading axes):
+      mode: () int32, one of the MODE_* codes.
+      n_indirect: () int32, visible neighbours whose indirect measurements were used.
+      innovation: (2,) z_i0 - C xbar^i_i0 (eq:measrement_model_target; m), 0 without a measurement.
+      S: (2, 2) C P^-_i0 C' + Sigma_i0,q (m^2).
+      nis: () innovation' S^-1 innovation (dimensionless; 0 without a measurement).
+    """
 
     mode: jnp.ndarray
     n_indirect: jnp.ndarray
@@ -109,7 +150,18 @@ class DkfInfo(NamedTuple):
 class TargetFilter(NamedTuple):
     """init(x0, P0) -> DkfState; predict(state, u_prev, params) -> prior DkfState;
     update(prior, inputs, neighbours, params) -> (DkfState, DkfInfo);
-    step = update(predict(...)) for callers that already hold the neighbours' priors."""
+    step = update(predict(...)) for callers that already hold the neighbours' priors.
+
+    Attributes:
+      init: ``init(x0 (4,), P0 (4, 4)) -> DkfState`` (any leading axes kept).
+      predict: ``predict(state: DkfState, u_prev (2,) m/s^2, params: DkfParams) -> DkfState``,
+        eq:predictDKF (any leading axes).
+      update: ``update(prior: DkfState, inputs: DkfInputs, nb: DkfNeighbours, params) ->
+        (DkfState, DkfInfo)`` for one agent (nb with leading neighbour axis M), eq:updateDKF.
+      step: ``step(state, inputs, nb, params)`` = update(predict(state, inputs.u_prev)), one agent.
+      name: the filter's name (``event_dkf``, ``always_fuse_dkf``, ``ci_dkf``, ``local_kf``).
+      flat: :class:`FlatDkfOps`, the same predict/update on flat leaves.
+    """
 
     init: Callable
     predict: Callable
@@ -122,7 +174,18 @@ class TargetFilter(NamedTuple):
 class FlatNeighbours(NamedTuple):
     """:class:`DkfNeighbours` as flat leaves whose first axis is the neighbour axis: mask;
     q (2 leaves); R_q, the upper triangle (3); x_prior (4); P_prior, upper triangle (10);
-    x_rel (4); P_rel (10)."""
+    x_rel (4); P_rel (10).
+
+    Attributes (every leaf of shape (M,) + S, S the shape of the agent's own leaves: () for
+    one agent, e.g. (N, B) in the simulator, see :mod:`circumnav_jax.agent.messages`):
+      mask: bool, j's message arrived this step.
+      q: 2 leaves (x, y), q_j0 (m), NaN when j does not see the target.
+      R_q: 3 leaves, the upper triangle (00, 01, 11) of Sigma^j_j0,q (m^2).
+      x_prior: 4 leaves, j's prior xbar^j_j0 (m, m, m/s, m/s).
+      P_prior: 10 leaves, the upper triangle of P^-_j0, row by row.
+      x_rel: 4 leaves, xhat_ij (m, m, m/s, m/s) (the first 4 leaves of the relative filter's flat state).
+      P_rel: 10 leaves, the upper triangle of P^+_ij, row by row.
+    """
 
     mask: jnp.ndarray
     q: tuple
@@ -141,13 +204,31 @@ class FlatDkfOps(NamedTuple):
     batch of agents and trials is never stacked into (..., 4, 4) arrays inside a loop.
 
     predict(flat, u_prev (2 leaves), params) -> flat prior;
-    update(prior, flat_inputs, FlatNeighbours, params) -> (flat, FlatDkfInfo)."""
+    update(prior, flat_inputs, FlatNeighbours, params) -> (flat, FlatDkfInfo).
+
+    Attributes:
+      predict: ``predict(flat: 14 leaves S, u_prev: 2 leaves S (m/s^2), params: DkfParams)
+        -> 14 leaves S``, eq:predictDKF.
+      update: ``update(prior: 14 leaves S, inputs: 5 leaves S, nb: FlatNeighbours ((M,) + S),
+        params: DkfParams) -> (14 leaves S, FlatDkfInfo)``, eq:measrement_model_target and
+        eq:updateDKF (or the mode's variant).
+    """
 
     predict: Callable
     update: Callable
 
 
 class FlatDkfInfo(NamedTuple):
+    """:class:`DkfInfo` as flat leaves, all of the own leaves' shape S.
+
+    Attributes:
+      mode: S int32, one of the MODE_* codes.
+      n_indirect: S int32, visible neighbours whose indirect measurements were used.
+      innovation: 2 leaves (x, y) z_i0 - C xbar^i_i0 (m), 0 without a measurement.
+      S: 3 leaves, the upper triangle (00, 01, 11) of C P^-_i0 C' + Sigma_i0,q (m^2).
+      nis: S, innovation' S^-1 innovation (0 without a measurement).
+    """
+
     mode: jnp.ndarray
     n_indirect: jnp.ndarray
     innovation: tuple
@@ -156,41 +237,81 @@ class FlatDkfInfo(NamedTuple):
 
 
 def flatten_state(state: DkfState) -> tuple:
-    return tuple(state.x[..., i] for i in range(4)) + sm.upper(sm.to_lists(state.P))
+    """A DKF state (or prior) as 14 flat leaves.
+
+    Args:
+      state: :class:`DkfState` with any leading shape S (x S + (4,), P S + (4, 4)).
+    Returns:
+      14 leaves of shape S: x_0..x_3 (m, m, m/s, m/s), then the upper triangle of P row by
+      row (P_00, P_01, P_02, P_03, P_11, ..., P_33).
+    """
+    return tuple(state.x[..., i] for i in range(4)) + smallmat.upper(smallmat.to_lists(state.P))
 
 
 def unflatten_state(flat) -> DkfState:
-    return DkfState(jnp.stack(flat[:4], axis=-1), sm.to_array(sm.sym_from_upper(flat[4:], 4), flat[0]))
+    """Inverse of :func:`flatten_state`.
+
+    Args:
+      flat: 14 leaves of one shape S.
+    Returns:
+      :class:`DkfState` with x S + (4,), P S + (4, 4) (symmetric).
+    """
+    return DkfState(jnp.stack(flat[:4], axis=-1), smallmat.to_array(smallmat.sym_from_upper(flat[4:], 4), flat[0]))
 
 
 def flatten_inputs(inputs: DkfInputs) -> tuple:
-    return (inputs.q[..., 0], inputs.q[..., 1]) + sm.upper(sm.to_lists(inputs.R_q))
+    """The own measurement as the 5 flat leaves the flat ``update`` reads (``u_prev`` is not
+    included: it goes to ``predict``).
+
+    Args:
+      inputs: :class:`DkfInputs` with any leading shape S (q S + (2,), R_q S + (2, 2)).
+    Returns:
+      (q_0, q_1 (m), R_00, R_01, R_11 (m^2)), each of shape S.
+    """
+    return (inputs.q[..., 0], inputs.q[..., 1]) + smallmat.upper(smallmat.to_lists(inputs.R_q))
 
 
 def flatten_neighbours(nb: DkfNeighbours) -> FlatNeighbours:
-    """Flat leaves (M,) from one agent's neighbour arrays (M, 2), (M, 4, 4) etc."""
-    return FlatNeighbours(mask=nb.mask, q=(nb.q[..., 0], nb.q[..., 1]), R_q=sm.upper(sm.to_lists(nb.R_q)),
+    """Flat leaves (M,) from one agent's neighbour arrays (M, 2), (M, 4, 4) etc.
+
+    Args:
+      nb: :class:`DkfNeighbours` of one agent (mask (M,), q (M, 2), R_q (M, 2, 2),
+        x_prior and x_rel (M, 4), P_prior and P_rel (M, 4, 4)); extra axes between M and the
+        matrix axes are kept (leaves (M,) + S).
+    Returns:
+      :class:`FlatNeighbours` with leaves of shape (M,) (or (M,) + S).
+    """
+    return FlatNeighbours(mask=nb.mask, q=(nb.q[..., 0], nb.q[..., 1]), R_q=smallmat.upper(smallmat.to_lists(nb.R_q)),
                           x_prior=tuple(nb.x_prior[..., i] for i in range(4)),
-                          P_prior=sm.upper(sm.to_lists(nb.P_prior)),
-                          x_rel=tuple(nb.x_rel[..., i] for i in range(4)), P_rel=sm.upper(sm.to_lists(nb.P_rel)))
+                          P_prior=smallmat.upper(smallmat.to_lists(nb.P_prior)),
+                          x_rel=tuple(nb.x_rel[..., i] for i in range(4)), P_rel=smallmat.upper(smallmat.to_lists(nb.P_rel)))
 
 
 def _flat_predict(flat, u_prev, params: DkfParams, dt: float):
     """eq:predictDKF on flat leaves: xbar = A xhat + B u_i0, P^- = A P^+ A' + Q_i0 with
-    A = [[I, dt I], [0, I]] written out (upper triangle only); a non-finite u is replaced by 0."""
+    A = [[I, dt I], [0, I]] written out (upper triangle only); a non-finite u is replaced by 0.
+
+    Args:
+      flat: 14 leaves of a shape S (:func:`flatten_state`), the posterior of step k-1.
+      u_prev: 2 leaves (x, y) broadcastable to S, u_i,k-1 (m/s^2).
+      params: :class:`DkfParams` (q (4,) read).
+      dt: filter period (s), a Python float (static).
+    Returns:
+      14 leaves of shape S: the prior xbar^i_i0, P^-_i0.
+    """
     dtype = flat[0].dtype
     q = jnp.asarray(params.q, dtype)
     ok = jnp.isfinite(u_prev[0]) & jnp.isfinite(u_prev[1])
     ux, uy = jnp.where(ok, u_prev[0], 0.0), jnp.where(ok, u_prev[1], 0.0)
     x0, x1, x2, x3 = flat[:4]
-    P = sm.sym_from_upper(flat[4:], 4)
+    P = smallmat.sym_from_upper(flat[4:], 4)
     x = (x0 + dt * x2, x1 + dt * x3, x2 + dt * ux, x3 + dt * uy)
     # A P A': rows of A P are P[i] + dt P[i+2] for i < 2, P[i] for i >= 2
     AP = [[P[i][j] + dt * P[i + 2][j] for j in range(4)] if i < 2 else P[i] for i in range(4)]
     APA = [[AP[i][j] + dt * AP[i][j + 2] if j < 2 else AP[i][j] for j in range(4)] for i in range(4)]
     for i in range(4):
         APA[i][i] = APA[i][i] + q[i]
-    return x + sm.upper(APA)
+    return x + smallmat.upper(APA)
 
 
 def _sanitize_flat(nb: FlatNeighbours):
@@ -203,9 +324,24 @@ def _sanitize_flat(nb: FlatNeighbours):
 
 def _make_flat_update(mode: str):
     def update(prior, inputs, nb: FlatNeighbours, params: DkfParams):
+        """The measurement and consensus update of ``mode`` on flat leaves
+        (eq:measrement_model_target, eq:indirect_measure, eq:indirect_estimate, eq:updateDKF).
+
+        Args:
+          prior: 14 leaves of shape S (:func:`flatten_state`), own prior xbar^i_i0, P^-_i0;
+            their dtype is the computation dtype.
+          inputs: 5 leaves of shape S (:func:`flatten_inputs`): own q_i0 (m; NaN when not
+            visible) and the upper triangle of Sigma^i_i0,q (m^2).
+          nb: :class:`FlatNeighbours`, leaves (M,) + S (sums over axis 0); a slot with mask
+            False or any non-finite prior/relative leaf is left out.
+          params: :class:`DkfParams` (q (4,) only for the reverse-mode barrier, epsilon ()).
+        Returns:
+          (14 leaves of shape S, the posterior xhat^i_i0, P^+_i0 (the prior unchanged when
+          nothing was fused); :class:`FlatDkfInfo` with leaves of shape S).
+        """
         dtype = prior[0].dtype
         xp = list(prior[:4])
-        Pm = sm.sym_from_upper(prior[4:], 4)
+        Pm = smallmat.sym_from_upper(prior[4:], 4)
         q0, q1, r00, r01, r11 = inputs
         own = jnp.isfinite(q0) & jnp.isfinite(q1)
         qo = [jnp.where(own, q0, 0.0), jnp.where(own, q1, 0.0)]
@@ -227,15 +363,15 @@ def _make_flat_update(mode: str):
             return [[jnp.where(c, A[i][j], B[i][j]) for j in range(2)] for i in range(2)]
 
         if mode == "always":
-            Ri_own = sm.inv2(where2(own, R_own, eye2))
+            Ri_own = smallmat.inv2(where2(own, R_own, eye2))
             Ri_own = [[jnp.where(own, e, 0.0) for e in row] for row in Ri_own]
-            Rj = sm.sym_from_upper(Rj_up, 2)
-            Ri_j = [[e * w_sees for e in row] for row in sm.inv2(Rj)]
+            Rj = smallmat.sym_from_upper(Rj_up, 2)
+            Ri_j = [[e * w_sees for e in row] for row in smallmat.inv2(Rj)]
             info_mat = [[Ri_own[i][j] + jnp.sum(Ri_j[i][j], 0) for j in range(2)] for i in range(2)]
             info_vec = [Ri_own[i][0] * qo[0] + Ri_own[i][1] * qo[1]
                         + jnp.sum(Ri_j[i][0] * z_j[0] + Ri_j[i][1] * z_j[1], 0) for i in range(2)]
             has_meas = own | (n_sees > 0)
-            R = sm.inv2(where2(has_meas, info_mat, eye2))
+            R = smallmat.inv2(where2(has_meas, info_mat, eye2))
             z = [R[i][0] * info_vec[0] + R[i][1] * info_vec[1] for i in range(2)]
             use_ind = ~own & (n_sees > 0)
             n_ind = n_sees
@@ -243,13 +379,13 @@ def _make_flat_update(mode: str):
             use_ind = (~own) & (n_sees > 0) if mode in ("event", "ci") else jnp.zeros(own.shape, bool)
             denom = jnp.maximum(n_sees, 1.0)
             z_ind = [jnp.sum(z_j[a] * w_sees, 0) / denom for a in range(2)]
-            R_ind = sm.sym_from_upper([jnp.sum(jnp.where(sees, e, 0.0), 0) / (denom * denom) for e in Rj_up], 2)
+            R_ind = smallmat.sym_from_upper([jnp.sum(jnp.where(sees, e, 0.0), 0) / (denom * denom) for e in Rj_up], 2)
             z = [jnp.where(own, qo[a], z_ind[a]) for a in range(2)]
             R = where2(own, R_own, where2(use_ind, R_ind, eye2))
             has_meas = own | use_ind
             n_ind = jnp.where(use_ind, n_sees, 0.0)
         mode_code = jnp.where(own, MODE_DIRECT, MODE_INDIRECT)
-        Rinv = sm.scale(has_meas.astype(dtype), sm.inv2(R))
+        Rinv = smallmat.scale(has_meas.astype(dtype), smallmat.inv2(R))
         # consensus on the indirect priors xbar^j_i0 = xbar^j_j0 + xhat_ij, P^j = P^-_j0 + P^+_ij
         eye4_up = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0, 0.0, 1.0)
         # reverse mode: cotangent barriers (adjoint.py) at the indirect priors, whose
@@ -257,10 +393,10 @@ def _make_flat_update(mode: str):
         one = adjoint.runtime_one(params.q)
         Pj_up, xbar_j = adjoint.barrier(([jnp.where(ok, a + b, e) for a, b, e in zip(nb.P_prior, nb.P_rel, eye4_up)],
                                          [jnp.where(ok, a + b, 0.0) for a, b in zip(nb.x_prior, nb.x_rel)]), one)
-        Pj = sm.sym_from_upper(Pj_up, 4)
-        Pj_inv = sm.scale(w_ok, sm.inv4_sym(Pj))
+        Pj = smallmat.sym_from_upper(Pj_up, 4)
+        Pj_inv = smallmat.scale(w_ok, smallmat.inv4_sym(Pj))
         innov = [z[0] - xp[0], z[1] - xp[1]]
-        Pm_inv = sm.inv4_sym(Pm)
+        Pm_inv = smallmat.inv4_sym(Pm)
 
         def info_update(I, W):  # I + C' W C: W added to the position block
             out = [list(r) for r in I]
@@ -281,11 +417,11 @@ def _make_flat_update(mode: str):
             # weights ~ 1 / tr of the position blocks).
             tr_p = Pm[0][0] + Pm[1][1]
             w_m = jnp.where(use_ind & ~own, tr_p / (tr_p + R[0][0] + R[1][1]), 0.0)
-            Rw = sm.scale(jnp.where(own, 1.0, w_m), Rinv)
+            Rw = smallmat.scale(jnp.where(own, 1.0, w_m), Rinv)
             # barriers at the two information matrices and b: each of their cotangents is read
             # by a dozen adjoint kernels, which otherwise all recompute it
-            Pu_inv = adjoint.barrier(info_update(sm.scale(1.0 - w_m, Pm_inv), Rw), one)
-            Pu = sm.inv4_sym(Pu_inv)
+            Pu_inv = adjoint.barrier(info_update(smallmat.scale(1.0 - w_m, Pm_inv), Rw), one)
+            Pu = smallmat.inv4_sym(Pu_inv)
             g = mv(Rw, innov)
             xu = [xp[i] + Pu[i][0] * g[0] + Pu[i][1] * g[1] for i in range(4)]
             w_self = 1.0 / (Pu[0][0] + Pu[1][1] + Pu[2][2] + Pu[3][3])
@@ -294,7 +430,7 @@ def _make_flat_update(mode: str):
             w_self, w_j = w_self / tot, w_j / tot
             P_inv = adjoint.barrier([[w_self * Pu_inv[i][j] + jnp.sum(w_j * Pj_inv[i][j], 0) for j in range(4)]
                                      for i in range(4)], one)
-            P = sm.inv4_sym(P_inv)
+            P = smallmat.inv4_sym(P_inv)
             a_self = mv(Pu_inv, xu)
             a_j = mv(Pj_inv, xbar_j)
             b = adjoint.barrier([w_self * a_self[i] + jnp.sum(w_j * a_j[i], 0) for i in range(4)], one)
@@ -302,21 +438,21 @@ def _make_flat_update(mode: str):
         else:
             # eq:updateDKF
             sum_Pj = [[jnp.sum(Pj_inv[i][j], 0) for j in range(4)] for i in range(4)]
-            P_inv = info_update(sm.add(Pm_inv, sum_Pj), Rinv)
-            P = sm.inv4_sym(P_inv)
+            P_inv = info_update(smallmat.add(Pm_inv, sum_Pj), Rinv)
+            P = smallmat.inv4_sym(P_inv)
             diff = [jnp.where(ok, xbar_j[i] - xp[i], 0.0) for i in range(4)]
             cons = [jnp.sum(e, 0) for e in mv(Pj_inv, diff)]
             g = mv(Rinv, innov)
             x = [xp[i] + P[i][0] * g[0] + P[i][1] * g[1] + params.epsilon * sum(P[i][j] * cons[j] for j in range(4))
                  for i in range(4)]
-        S = sm.add([[Pm[0][0], Pm[0][1]], [Pm[0][1], Pm[1][1]]], R)
-        nis = jnp.where(has_meas, sm.quad_form(innov, sm.inv2(S)), 0.0)
+        S = smallmat.add([[Pm[0][0], Pm[0][1]], [Pm[0][1], Pm[1][1]]], R)
+        nis = jnp.where(has_meas, smallmat.quad_form(innov, smallmat.inv2(S)), 0.0)
         any_nb = jnp.sum(w_ok, 0) > 0
         mode_code = jnp.where(has_meas, mode_code, jnp.where(any_nb, MODE_CONSENSUS_ONLY, MODE_PREDICT_ONLY))
         nothing = ~has_meas & ~any_nb
-        flat = tuple(jnp.where(nothing, a, b) for a, b in zip(prior, tuple(x) + sm.upper(P)))
+        flat = tuple(jnp.where(nothing, a, b) for a, b in zip(prior, tuple(x) + smallmat.upper(P)))
         info = FlatDkfInfo(mode=mode_code.astype(jnp.int32), n_indirect=n_ind.astype(jnp.int32),
-                           innovation=tuple(jnp.where(has_meas, e, 0.0) for e in innov), S=sm.upper(S), nis=nis)
+                           innovation=tuple(jnp.where(has_meas, e, 0.0) for e in innov), S=smallmat.upper(S), nis=nis)
         return flat, info
 
     return update
@@ -324,7 +460,17 @@ def _make_flat_update(mode: str):
 
 def predict(state: DkfState, u_prev, params: DkfParams, dt: float) -> DkfState:
     """eq:predictDKF: xbar = A xhat + B u_i0, P^- = A P^+ A' + Q_i0 (u_i0 = u_i); a
-    non-finite u is replaced by 0."""
+    non-finite u is replaced by 0.
+
+    Args:
+      state: :class:`DkfState` of step k-1, x S + (4,), P S + (4, 4) for any leading shape S
+        (S = () for one agent).
+      u_prev: S + (2,) own control u_i,k-1 (m/s^2).
+      params: :class:`DkfParams` (q (4,) read).
+      dt: filter period (s), a Python float (static).
+    Returns:
+      The prior :class:`DkfState` (xbar^i_i0 S + (4,), P^-_i0 S + (4, 4)).
+    """
     return unflatten_state(_flat_predict(flatten_state(state), (u_prev[..., 0], u_prev[..., 1]), params, dt))
 
 
@@ -332,43 +478,103 @@ def _make(mode: str, dt: float, name: str) -> TargetFilter:
     flat_update = _make_flat_update(mode)
 
     def flat_predict(flat, u_prev, params):
+        """:func:`_flat_predict` with this filter's dt: 14 leaves S, u_prev 2 leaves S (m/s^2),
+        :class:`DkfParams` -> 14 prior leaves S (eq:predictDKF)."""
         return _flat_predict(flat, u_prev, params, dt)
 
     def init(x0, P0) -> DkfState:
+        """The initial state.
+
+        Args:
+          x0: (4,) xhat^i_i0,0 = [p_i0, v_i0] (m, m/s); any leading axes are kept.
+          P0: (4, 4) P^+_i0,0, same leading axes.
+        Returns:
+          :class:`DkfState` (x0, P0) as JAX arrays.
+        """
         return DkfState(jnp.asarray(x0), jnp.asarray(P0))
 
     def pred(state, u_prev, params):
+        """:func:`predict` with this filter's dt (``TargetFilter.predict``): state (x S + (4,),
+        P S + (4, 4)), u_prev S + (2,) (m/s^2), :class:`DkfParams` -> prior :class:`DkfState`."""
         return predict(state, u_prev, params, dt)
 
     def update(prior: DkfState, inputs: DkfInputs, nb: DkfNeighbours, params: DkfParams):
+        """The array form of the flat update (``TargetFilter.update``), for one agent.
+
+        Args:
+          prior: :class:`DkfState` of step k: xbar^i_i0 (4,), P^-_i0 (4, 4).
+          inputs: :class:`DkfInputs`: q (2,) m, R_q (2, 2) m^2 (u_prev is not read).
+          nb: :class:`DkfNeighbours` with leading neighbour axis M.
+          params: :class:`DkfParams`.
+        Returns:
+          (:class:`DkfState` posterior x (4,), P (4, 4); :class:`DkfInfo` mode (), n_indirect (),
+          innovation (2,), S (2, 2), nis ()).
+        """
         flat, fi = flat_update(flatten_state(prior), flatten_inputs(inputs), flatten_neighbours(nb), params)
         info = DkfInfo(mode=fi.mode, n_indirect=fi.n_indirect, innovation=jnp.stack(fi.innovation, -1),
-                       S=sm.to_array(sm.sym_from_upper(fi.S, 2), fi.nis), nis=fi.nis)
+                       S=smallmat.to_array(smallmat.sym_from_upper(fi.S, 2), fi.nis), nis=fi.nis)
         return unflatten_state(flat), info
 
     def step(state, inputs: DkfInputs, nb: DkfNeighbours, params: DkfParams):
+        """predict then update, for one agent (``TargetFilter.step``).
+
+        Args:
+          state: :class:`DkfState` of step k-1 (x (4,), P (4, 4)).
+          inputs: :class:`DkfInputs` of step k (q (2,), R_q (2, 2), u_prev (2,)).
+          nb: :class:`DkfNeighbours` (leading axis M) with the neighbours' priors of step k.
+          params: :class:`DkfParams`.
+        Returns:
+          (:class:`DkfState`, :class:`DkfInfo`) as ``update``.
+        """
         return update(pred(state, inputs.u_prev, params), inputs, nb, params)
 
     return TargetFilter(init, pred, update, step, name, FlatDkfOps(flat_predict, flat_update))
 
 
 def event_triggered_dkf(dt: float = 0.1) -> TargetFilter:
-    """The paper's event-triggered DKF (eq:direct_measure ... eq:updateDKF), implemented literally."""
+    """The paper's event-triggered DKF (eq:direct_measure ... eq:updateDKF), implemented literally.
+
+    Args:
+      dt: filter period (s), a Python float (static; baked into A and B of eq:predictDKF).
+    Returns:
+      :class:`TargetFilter` (init/predict/update/step on :class:`DkfState` x (4,), P (4, 4)
+      per agent, and its :class:`FlatDkfOps`).
+    """
     return _make("event", dt, "event_dkf")
 
 
 def always_fuse_dkf(dt: float = 0.1) -> TargetFilter:
-    """Baseline: neighbours' indirect measurements fused at every step (no trigger), plus consensus."""
+    """Baseline: neighbours' indirect measurements fused at every step (no trigger), plus consensus.
+
+    Args:
+      dt: filter period (s), a Python float (static; baked into A and B of eq:predictDKF).
+    Returns:
+      :class:`TargetFilter` (init/predict/update/step on :class:`DkfState` x (4,), P (4, 4)
+      per agent, and its :class:`FlatDkfOps`).
+    """
     return _make("always", dt, "always_fuse_dkf")
 
 
 def ci_dkf(dt: float = 0.1) -> TargetFilter:
     """Variant: the paper's event trigger with covariance intersection for the indirect
     measurement and the consensus (consistent under unknown correlations; measured in the
-    dkf-occlusion study)."""
+    dkf-occlusion study).
+
+    Args:
+      dt: filter period (s), a Python float (static).
+    Returns:
+      :class:`TargetFilter` named ``ci_dkf`` (shapes as :func:`event_triggered_dkf`).
+    """
     return _make("ci", dt, "ci_dkf")
 
 
 def local_kf(dt: float = 0.1) -> TargetFilter:
-    """Baseline: each agent on its own stereo measurements only (prediction when occluded)."""
+    """Baseline: each agent on its own stereo measurements only (prediction when occluded).
+
+    Args:
+      dt: filter period (s), a Python float (static; baked into A and B of eq:predictDKF).
+    Returns:
+      :class:`TargetFilter` (init/predict/update/step on :class:`DkfState` x (4,), P (4, 4)
+      per agent, and its :class:`FlatDkfOps`).
+    """
     return _make("local", dt, "local_kf")

@@ -25,6 +25,16 @@ METHODS = tuple(FILTERS)
 
 
 def make_filter(name: str, dt: float) -> RelativeFilter:
+    """The filter ``FILTERS[name](dt)``.
+
+    Args:
+      name: one of :data:`METHODS` (``rls``, ``kf``, ``modified_kf``, ``bias_compensated_kf``).
+      dt: filter period (s), a Python float.
+    Returns:
+      :class:`~circumnav_jax.estimation.relative_kf.RelativeFilter`.
+    Raises:
+      ValueError: unknown name.
+    """
     try:
         return FILTERS[name](dt)
     except KeyError:
@@ -37,12 +47,13 @@ def run_filter(filt: RelativeFilter, params, inputs, record: Callable | None = N
     Args:
       filt: an (init, step) pair.
       params: RelFilterParams.
-      inputs: RelInputs with leading time axis T.
+      inputs: RelInputs with leading time axis T (d (T,) m, delta (T, 2) m, u_prev (T, 2) m/s^2).
       record: optional ``record(state, info, extra_k) -> pytree`` reduced per step, so that
         only what is needed leaves the loop (default: the state and info).
       extra: optional pytree with leading axis T passed to ``record`` (e.g. truth).
     Returns:
       (final_state, stacked records).
+      The records have a leading axis T (default: the states, e.g. x (T, 4), and the infos).
     """
     if record is None:
         record = lambda s, i, e: (s, i)  # noqa: E731
@@ -65,8 +76,15 @@ def run_filter_batch(filt: RelativeFilter, params, inputs, record: Callable | No
     precomputed input sequences (benchmarks, replays).
 
     Args:
+      filt: an (init, step) pair; its ``flat`` form is used when present.
+      params: RelFilterParams, shared by all trials.
+      inputs: RelInputs with leading axes (T, B) (d (T, B) m, delta (T, B, 2) m,
+        u_prev (T, B, 2) m/s^2).
       record: ``record(state, info, extra_t) -> pytree`` on the whole batch at one step
         (state is a batched RelState; only what ``record`` uses is computed).
+        Default: the state and the info. State leaves have a leading B (x (B, 4)); the info
+        fields too (innovation (B, 3); (B, 1) for RLS).
+      extra: optional pytree with leading time axis T (e.g. (T, B) + ... truth) passed to ``record``.
     Returns:
       (final batched state, stacked records with leading axis T).
     """

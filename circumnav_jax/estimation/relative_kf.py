@@ -28,7 +28,7 @@ from typing import Callable, NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from circumnav_jax.numerics import adjoint, smallmat as sm
+from circumnav_jax.numerics import adjoint, smallmat
 
 __all__ = [
     "RelFilterParams", "RelInputs", "RelState", "RelInfo", "RelativeFilter",
@@ -48,13 +48,24 @@ STATUS_NONFINITE_INPUT = 2
 class RelFilterParams(NamedTuple):
     """What the relative-localization filters assume (paper Sec. V-A).
 
-    q: diagonal of Q_ij (4,), process noise of x_ij = [p_ij, v_ij].
-    sigma_star: diagonal of Sigma*_ij (3,), noise of z = [y, xi].
-    sigma_delta: diagonal of Sigma_ij,delta (2,), relative-displacement noise.
-    a: tanh rate of the modified KF weighting tanh(a k), in (0, 1).
-    p0: initial covariance P_0 = p0 * I (xhat_0 = 0 as in the paper).
-    rls_lambda: forgetting factor of the RLS baseline, in (0, 1].
-    rls_p0: initial RLS covariance rls_p0 * I.
+    The same params serve one pair and a batch (they are broadcast, never vmapped, by
+    :func:`~circumnav_jax.estimation.filter_registry.run_filter` and the flat step); each
+    field may also be a traced array of the shape below (sweeps, gradients).
+
+    Attributes:
+      q: (4,) diagonal of Q_ij (eq:predictKFM), process noise of x_ij = [p_ij, v_ij] per
+        step (m^2, m^2, m^2/s^2, m^2/s^2).
+      sigma_star: (3,) diagonal of Sigma*_ij, noise of z = [y, xi] (eq:relative_measurement_uav;
+        m^4 for y = (d_k^2 - d_{k-1}^2 - ||delta||^2) / 2, m^2 for each xi component).
+      sigma_delta: (2,) diagonal of Sigma_ij,delta, relative-displacement noise
+        (eq:relative_displacement, eq:relative_measurement_covariance; m^2).
+      a: () tanh rate of the modified KF weighting tanh(a k), in (0, 1) (per step,
+        dimensionless; eq:relative_measurement_covariance).
+      p0: () initial covariance P_0 = p0 * I (xhat_0 = 0 as in the paper; m^2 on the
+        position, m^2/s^2 on the velocity entries).
+      rls_lambda: () forgetting factor of the RLS baseline, in (0, 1] (dimensionless).
+      rls_p0: () initial RLS covariance P_theta,0 = rls_p0 * I (1/m^2, the unscaled
+        (sum delta delta')^-1 of the regression).
     """
 
     q: np.ndarray = np.full(4, 2e-4)
@@ -69,9 +80,18 @@ class RelFilterParams(NamedTuple):
 class RelInputs(NamedTuple):
     """What quadrotor i has at step k for neighbour j.
 
-    d: UWB range d_ij,k after Algorithm 1 (m).
-    delta: relative VIO displacement delta_ij,k = delta_i,k - delta_j,k (2,), eq:relative_displacement.
-    u_prev: relative control u_ij,k-1 = u_i,k-1 - u_j,k-1 (2,), exchanged over the network.
+    Shapes are for one unbatched pair; a batch or a time sequence adds the same leading
+    axes to every field (e.g. (T,) + shape for :func:`~circumnav_jax.estimation.filter_registry.run_filter`,
+    (T, B) + shape for ``run_filter_batch``, (N, N-1) + shape in
+    :func:`~circumnav_jax.estimation.network_estimation.relative_inputs`).
+
+    Attributes:
+      d: () UWB range d_ij,k after Algorithm 1 (alg:preprocessing_uwb, eq:uwb_distance; m);
+        NaN/inf: no range this step (prediction only).
+      delta: (2,) relative VIO displacement delta_ij,k = delta_i,k - delta_j,k,
+        eq:relative_displacement (m).
+      u_prev: (2,) relative control u_ij,k-1 = u_i,k-1 - u_j,k-1, exchanged over the network
+        (m/s^2).
     """
 
     d: jnp.ndarray
@@ -80,8 +100,14 @@ class RelInputs(NamedTuple):
 
 
 class RelState(NamedTuple):
-    """x: posterior [p_ij, v_ij] (4,); P: posterior covariance (4, 4);
-    d_prev: the previous range d_ij,k-1 (NaN before the first); k: steps taken."""
+    """The carried state of one pair (a batch adds leading axes to every field).
+
+    Attributes:
+      x: (4,) posterior xhat_ij,k = [p_ij, v_ij] (m, m, m/s, m/s).
+      P: (4, 4) posterior covariance P^+_ij,k (symmetric; m^2 / m^2/s / m^2/s^2 blocks).
+      d_prev: () the previous range d_ij,k-1 (m; NaN before the first).
+      k: () steps taken (a float of the state's dtype; the k of tanh(a k)).
+    """
 
     x: jnp.ndarray
     P: jnp.ndarray
@@ -92,11 +118,16 @@ class RelState(NamedTuple):
 class RelInfo(NamedTuple):
     """Per-step diagnostics (not carried).
 
-    innovation: z - H xbar (3,) for the KFs, (1,) for RLS.
-    S: innovation covariance H P^- H' + Sigma_k.
-    nis: innovation' S^-1 innovation (0 when no update ran).
-    updated: whether the measurement update ran.
-    status: one of the STATUS_* codes.
+    Shapes are for one pair; from the flat step (:class:`FlatOps`) every field has the
+    leaves' shape S in front instead (innovation S + (3,), S S + (3, 3), the rest S).
+
+    Attributes:
+      innovation: z - H xbar (3,) for the KFs ([m^2, m, m]; 0 when no update ran), (1,) for RLS (m^2).
+      S: innovation covariance H P^- H' + Sigma_k (eq:correctKFM), (3, 3) for the KFs,
+        (1, 1) for RLS.
+      nis: () innovation' S^-1 innovation (dimensionless; 0 when no update ran).
+      updated: () bool, whether the measurement update ran.
+      status: () int32, one of the STATUS_* codes.
     """
 
     innovation: jnp.ndarray
@@ -113,6 +144,14 @@ class RelativeFilter(NamedTuple):
     step(state, inputs, params) -> (RelState, RelInfo)
     flat: optional structure-of-arrays form of the same step (see :class:`FlatOps`),
       used by :func:`~circumnav_jax.estimation.filter_registry.run_filter_batch`.
+
+    Attributes:
+      init: ``init(params: RelFilterParams) -> RelState`` (unbatched: x (4,), P (4, 4)).
+      step: ``step(state: RelState, inputs: RelInputs, params: RelFilterParams) ->
+        (RelState, RelInfo)`` for one unbatched pair (shapes as documented on the tuples;
+        vmap for batches).
+      name: the filter's key in :data:`~circumnav_jax.estimation.filter_registry.FILTERS`.
+      flat: :class:`FlatOps` or None (RLS has none).
     """
 
     init: Callable
@@ -122,7 +161,14 @@ class RelativeFilter(NamedTuple):
 
 
 def _init(params: RelFilterParams) -> RelState:
-    """xhat_0 = 0 (paper Sec. V-A), P_0 = p0 I, no previous range."""
+    """xhat_0 = 0 (paper Sec. V-A), P_0 = p0 I, no previous range (the ``init`` of every KF).
+
+    Args:
+      params: :class:`RelFilterParams`; only ``p0`` (() scalar) and the dtype of ``q`` are read.
+    Returns:
+      :class:`RelState` for one pair: x (4,) zeros, P (4, 4) = p0 I, d_prev () NaN, k () 0,
+      in the dtype of ``p0`` and ``q`` promoted.
+    """
     p0 = jnp.asarray(params.p0)
     dtype = jnp.result_type(p0, jnp.asarray(params.q))
     return RelState(
@@ -136,14 +182,26 @@ def _init(params: RelFilterParams) -> RelState:
 def predict(x, P, u, q, dt):
     """eq:predictKFM on nested lists: xbar = A xhat + B u, P^- = A P^+ A' + Q.
 
-    A = [[I, dt I], [0, I]], B = [0; dt I] (eq:dynamic_uav).
+    A = [[I, dt I], [0, I]], B = [0; dt I] (eq:dynamic_uav, eq:relative_dynamic_uav). Every
+    entry below is a scalar leaf of one common (broadcast) shape S: () for one pair, (B,)
+    for a batch, (M,) + A for an agent's neighbours; elementwise arithmetic only.
+
+    Args:
+      x: 4 leaves, the posterior xhat_ij,k-1 = [p_x, p_y, v_x, v_y] (m, m, m/s, m/s).
+      P: 4 x 4 nested list of leaves, the posterior P^+_ij,k-1.
+      u: 2 leaves (x, y), the relative control u_ij,k-1 (m/s^2), already finite.
+      q: 4 leaves (or scalars), the diagonal of Q_ij (m^2, m^2, m^2/s^2, m^2/s^2).
+      dt: filter period (s), a Python float (static).
+    Returns:
+      (xbar, P^-): a list of 4 leaves (m, m, m/s, m/s) and a 4 x 4 nested list, exactly
+      symmetric (upper triangle mirrored).
     """
     xb = [x[0] + dt * x[2], x[1] + dt * x[3], x[2] + dt * u[0], x[3] + dt * u[1]]
-    A = [[1.0, sm.ZERO, dt, sm.ZERO],
-         [sm.ZERO, 1.0, sm.ZERO, dt],
-         [sm.ZERO, sm.ZERO, 1.0, sm.ZERO],
-         [sm.ZERO, sm.ZERO, sm.ZERO, 1.0]]
-    Pm = sm.symmetrize_upper(sm.mm(sm.mm(A, P), sm.T(A)))
+    A = [[1.0, smallmat.ZERO, dt, smallmat.ZERO],
+         [smallmat.ZERO, 1.0, smallmat.ZERO, dt],
+         [smallmat.ZERO, smallmat.ZERO, 1.0, smallmat.ZERO],
+         [smallmat.ZERO, smallmat.ZERO, smallmat.ZERO, 1.0]]
+    Pm = smallmat.symmetrize_upper(smallmat.mm(smallmat.mm(A, P), smallmat.T(A)))
     Pm = [[Pm[i][j] + q[i] if i == j else Pm[i][j] for j in range(4)] for i in range(4)]
     return xb, Pm
 
@@ -155,22 +213,36 @@ def joseph_update(xb, Pm, z, H, R, cotangent_one=None):
     P^+ = (I - K H) P^- (I - K H)' + K R K'.
     Returns (xhat, P^+, innovation, S, S^-1) as nested lists. ``cotangent_one``: a runtime
     1 for :func:`adjoint.barrier` at S^-1, K and M (reverse mode only; the values do not change).
+
+    The measurement dimension is fixed at 3 (z = [y, xi_x, xi_y], eq:relative_measurement_uav);
+    every entry is a scalar leaf of one common (broadcast) shape S, or the structural zero
+    ``smallmat.ZERO`` (skipped in the products).
+
+    Args:
+      xb: 4 leaves, the prior xbar_ij,k (m, m, m/s, m/s).
+      Pm: 4 x 4 nested list, the prior P^-_ij,k (symmetric).
+      z: 3 leaves, the measurement z_ij,k = [y (m^2), xi_x (m), xi_y (m)].
+      H: 3 x 4 nested list, the measurement matrix H_ij,k = [[delta', 0], [0, dt I]] (m, s).
+      R: 3 x 3 nested list, the measurement covariance Sigma_ij,k (symmetric; m^4, m^2).
+      cotangent_one: None, or a () runtime 1 (:func:`adjoint.runtime_one`).
+    Returns:
+      (xhat: 4 leaves, P^+: 4 x 4 nested, innovation: 3 leaves, S: 3 x 3 nested, S^-1: 3 x 3 nested).
     """
-    PHt = sm.mm(Pm, sm.T(H))
-    S = sm.add(sm.mm(H, PHt), R)
-    Si = adjoint.barrier(sm.inv3_sym(S), cotangent_one)
-    K = adjoint.barrier(sm.mm(PHt, Si), cotangent_one)
-    innov = [z[m] - sm.mm(H, sm.vec(xb))[m][0] for m in range(3)]
-    xs = [xb[i] + sm.mm(K, sm.vec(innov))[i][0] for i in range(4)]
+    PHt = smallmat.mm(Pm, smallmat.T(H))
+    S = smallmat.add(smallmat.mm(H, PHt), R)
+    Si = adjoint.barrier(smallmat.inv3_sym(S), cotangent_one)
+    K = adjoint.barrier(smallmat.mm(PHt, Si), cotangent_one)
+    innov = [z[m] - smallmat.mm(H, smallmat.vec(xb))[m][0] for m in range(3)]
+    xs = [xb[i] + smallmat.mm(K, smallmat.vec(innov))[i][0] for i in range(4)]
     # (I - K H) P^- (I - K H)' + K R K' = M - (M H') K' + K R K' with M = (I - K H) P^- = P^- - K (P^- H')',
     # the same Joseph form factored to reuse P^- H' (exact for any gain K, not only the optimal one)
-    M = adjoint.barrier(sm.sub(Pm, sm.mm(K, sm.T(PHt))), cotangent_one)
-    MHt = sm.mm(M, sm.T(H))
-    KR = sm.mm(K, R)
+    M = adjoint.barrier(smallmat.sub(Pm, smallmat.mm(K, smallmat.T(PHt))), cotangent_one)
+    MHt = smallmat.mm(M, smallmat.T(H))
+    KR = smallmat.mm(K, R)
     Ps = [[None] * 4 for _ in range(4)]
     for i in range(4):
         for j in range(i, 4):
-            v = M[i][j] - sm.mm([MHt[i]], sm.vec(K[j]))[0][0] + sm.mm([KR[i]], sm.vec(K[j]))[0][0]
+            v = M[i][j] - smallmat.mm([MHt[i]], smallmat.vec(K[j]))[0][0] + smallmat.mm([KR[i]], smallmat.vec(K[j]))[0][0]
             Ps[i][j] = Ps[j][i] = v
     return xs, Ps, innov, S, Si
 
@@ -196,11 +268,11 @@ def _errors_in_variables_correction(xs, Ps, delta, sig_d, r0):
     gamma = jnp.where(damp, r0 / (2.0 * jnp.where(damp, lam, 1.0)), 1.0)
     s = [gamma * sig_d[0], gamma * sig_d[1]]
     Aw = [[r0 - s[0] * Ppp[0][0], -s[0] * Ppp[0][1]], [-s[1] * Ppp[1][0], r0 - s[1] * Ppp[1][1]]]
-    Ai = sm.inv2(Aw)
+    Ai = smallmat.inv2(Aw)
     W = [[Ai[0][0] * s[0], Ai[0][1] * s[1]], [Ai[1][0] * s[0], Ai[1][1] * s[1]]]
     W = [[W[0][0], 0.5 * (W[0][1] + W[1][0])], [0.5 * (W[0][1] + W[1][0]), W[1][1]]]
     C = [[Ps[i][0], Ps[i][1]] for i in range(4)]
-    CW = sm.mm(C, W)
+    CW = smallmat.mm(C, W)
     Pbc = [[None] * 4 for _ in range(4)]
     for i in range(4):
         for j in range(i, 4):
@@ -215,21 +287,42 @@ _UPPER = tuple((i, j) for i in range(4) for j in range(i, 4))
 
 def flatten_state(state: RelState) -> tuple:
     """State as a flat tuple of scalars (or of (B,) arrays for a batch with leading axis B):
-    x_0..x_3, the 10 upper-triangle entries of P, d_prev, k."""
+    x_0..x_3, the 10 upper-triangle entries of P, d_prev, k.
+
+    Args:
+      state: :class:`RelState` with any leading shape S (x S + (4,), P S + (4, 4), d_prev
+        and k S).
+    Returns:
+      16 leaves of shape S: x_0..x_3 (m, m, m/s, m/s), P_00, P_01, P_02, P_03, P_11, ...,
+      P_33 (upper triangle row by row), d_prev (m), k.
+    """
     return (tuple(state.x[..., i] for i in range(4)) + tuple(state.P[..., i, j] for i, j in _UPPER)
             + (state.d_prev, state.k))
 
 
 def unflatten_state(flat) -> RelState:
+    """Inverse of :func:`flatten_state`.
+
+    Args:
+      flat: 16 leaves of one shape S (layout of :func:`flatten_state`).
+    Returns:
+      :class:`RelState` with x S + (4,), P S + (4, 4) (symmetric), d_prev and k S.
+    """
     x = jnp.stack(flat[:4], axis=-1)
     P = [[None] * 4 for _ in range(4)]
     for n, (i, j) in enumerate(_UPPER):
         P[i][j] = P[j][i] = flat[4 + n]
-    return RelState(x=x, P=sm.to_array(P, flat[0]), d_prev=flat[14], k=flat[15])
+    return RelState(x=x, P=smallmat.to_array(P, flat[0]), d_prev=flat[14], k=flat[15])
 
 
 def flatten_inputs(inputs: RelInputs) -> tuple:
-    """(d, delta_x, delta_y, u_x, u_y), each a scalar or an array of any leading shape."""
+    """(d, delta_x, delta_y, u_x, u_y), each a scalar or an array of any leading shape.
+
+    Args:
+      inputs: :class:`RelInputs` with any leading shape S (d S, delta and u_prev S + (2,)).
+    Returns:
+      5 leaves of shape S: d (m), delta_x, delta_y (m), u_x, u_y (m/s^2).
+    """
     return (inputs.d, inputs.delta[..., 0], inputs.delta[..., 1], inputs.u_prev[..., 0], inputs.u_prev[..., 1])
 
 
@@ -240,6 +333,14 @@ class FlatOps(NamedTuple):
     (elementwise arithmetic broadcasts over the batch), so the batch never gets stacked
     into (B, 4, 4) arrays inside a loop; on CPU that is about 3x faster than vmapping
     :attr:`RelativeFilter.step`. Numbers are the same arithmetic as ``step``.
+
+    Attributes:
+      flatten_state: :func:`flatten_state`, RelState (S + ...) -> 16 leaves of shape S.
+      step: ``step(flat_state, flat_inputs, params) -> (flat_state, RelInfo)``: 16 state
+        leaves and 5 input leaves (:func:`flatten_inputs`) of one broadcast shape S,
+        :class:`RelFilterParams` (unbatched, broadcast); the info fields have S in front.
+      unflatten_state: :func:`unflatten_state`, 16 leaves of shape S -> RelState.
+      flatten_inputs: :func:`flatten_inputs`, RelInputs (S + ...) -> 5 leaves of shape S.
     """
 
     flatten_state: Callable
@@ -250,6 +351,20 @@ class FlatOps(NamedTuple):
 
 def _make_flat_step(dt: float, inflate: bool, compensate: bool):
     def flat_step(flat, inputs, params: RelFilterParams):
+        """One filter step (eq:predictKFM, eq:relative_measurement_uav, eq:correctKFM) on flat leaves.
+
+        Args:
+          flat: 16 leaves of a shape S (layout of :func:`flatten_state`): the posterior of
+            step k-1, d_{k-1} and k-1; their dtype is the computation dtype.
+          inputs: 5 leaves broadcastable to S (layout of :func:`flatten_inputs`): d_ij,k (m),
+            delta_ij,k (m), u_ij,k-1 (m/s^2); non-finite values are handled as in the module
+            docstring.
+          params: :class:`RelFilterParams` (q (4,), sigma_star (3,), sigma_delta (2,), a ()).
+        Returns:
+          (16 leaves of shape S: posterior of step k with d_prev = d_k (as given, possibly
+          NaN) and k; :class:`RelInfo` with innovation S + (3,), S S + (3, 3), nis,
+          updated, status S).
+        """
         dtype = flat[0].dtype
         q = jnp.asarray(params.q, dtype)
         sig = jnp.asarray(params.sigma_star, dtype)
@@ -285,9 +400,9 @@ def _make_flat_step(dt: float, inflate: bool, compensate: bool):
             y = 0.5 * (d_s * d_s - dp_s * dp_s - dd)  # the paper's y_ij,k
         xi = [dl[0] + dt * dt * u_s[0], dl[1] + dt * dt * u_s[1]]
         z = [y, xi[0], xi[1]]
-        H = [[dl[0], dl[1], sm.ZERO, sm.ZERO],
-             [sm.ZERO, sm.ZERO, dt, sm.ZERO],
-             [sm.ZERO, sm.ZERO, sm.ZERO, dt]]
+        H = [[dl[0], dl[1], smallmat.ZERO, smallmat.ZERO],
+             [smallmat.ZERO, smallmat.ZERO, dt, smallmat.ZERO],
+             [smallmat.ZERO, smallmat.ZERO, smallmat.ZERO, dt]]
         r0 = sig[0]
         if inflate:  # eq:relative_measurement_covariance
             r0 = r0 + jnp.tanh(params.a * k) * (sig_d[0] * xb[0] * xb[0] + sig_d[1] * xb[1] * xb[1])
@@ -295,12 +410,12 @@ def _make_flat_step(dt: float, inflate: bool, compensate: bool):
             m0, m1 = xb[0] - dl[0], xb[1] - dl[1]
             r0 = r0 + (sig_d[0] * (m0 * m0 + Pm[0][0]) + sig_d[1] * (m1 * m1 + Pm[1][1])
                        + 0.5 * (sig_d[0] * sig_d[0] + sig_d[1] * sig_d[1]))
-        R = [[r0, sm.ZERO, sm.ZERO], [sm.ZERO, sig[1], sm.ZERO], [sm.ZERO, sm.ZERO, sig[2]]]
+        R = [[r0, smallmat.ZERO, smallmat.ZERO], [smallmat.ZERO, sig[1], smallmat.ZERO], [smallmat.ZERO, smallmat.ZERO, sig[2]]]
         z, H, R = adjoint.barrier((z, H, R), one)
         xs, Ps, innov, S, Si = joseph_update(xb, Pm, z, H, R, one)
         if compensate:
             xs, Ps = _errors_in_variables_correction(xs, Ps, dl, [sig_d[0], sig_d[1]], r0)
-        nis = sm.quad_form(innov, Si)
+        nis = smallmat.quad_form(innov, Si)
 
         x_new = tuple(jnp.where(valid, a, b) for a, b in zip(xs, xb))
         P_new = tuple(jnp.where(valid, Ps[i][j], Pm[i][j]) for i, j in _UPPER)
@@ -309,7 +424,7 @@ def _make_flat_step(dt: float, inflate: bool, compensate: bool):
         ).astype(jnp.int32)
         info = RelInfo(
             innovation=jnp.where(valid[..., None], jnp.stack(innov, axis=-1), 0.0),
-            S=sm.to_array(S, d_s),
+            S=smallmat.to_array(S, d_s),
             nis=jnp.where(valid, nis, 0.0),
             updated=valid,
             status=status,
@@ -323,6 +438,16 @@ def _make_filter(dt: float, inflate: bool, compensate: bool, name: str) -> "Rela
     flat_step = _make_flat_step(dt, inflate, compensate)
 
     def step(state: RelState, inputs: RelInputs, params: RelFilterParams):
+        """The array form of ``flat_step`` (the :attr:`RelativeFilter.step` of the KFs).
+
+        Args:
+          state: :class:`RelState` of step k-1 for one pair (x (4,), P (4, 4), d_prev (), k ());
+            leading axes broadcast too (same arithmetic, elementwise).
+          inputs: :class:`RelInputs` of step k (d (), delta (2,), u_prev (2,)), same leading axes.
+          params: :class:`RelFilterParams`.
+        Returns:
+          (:class:`RelState` of step k, :class:`RelInfo` with innovation (3,), S (3, 3)).
+        """
         flat, info = flat_step(flatten_state(state), flatten_inputs(inputs), params)
         return unflatten_state(flat), info
 
@@ -337,7 +462,11 @@ def classical_kf(dt: float = 0.1) -> RelativeFilter:
     ||delta_ij,k||^2) / 2 and xi_ij,k = delta_ij,k + dt^2 u_ij,k-1.
 
     Args:
-      dt: filter period (static).
+      dt: filter period (s), a Python float (static; baked into A, B and H).
+    Returns:
+      :class:`RelativeFilter` named ``"kf"``: init(params) -> :class:`RelState` (x (4,),
+      P (4, 4)), step(state, inputs, params) -> (:class:`RelState`, :class:`RelInfo`)
+      for one pair, and the :class:`FlatOps` form of the same step.
     """
     return _make_filter(dt, inflate=False, compensate=False, name="kf")
 
@@ -348,6 +477,12 @@ def modified_kf(dt: float = 0.1) -> RelativeFilter:
     Same as :func:`classical_kf` but Sigma_ij,k = tanh(a k) diag(pbar' Sigma_delta pbar,
     0, 0) + Sigma*_ij (eq:relative_measurement_covariance), with pbar the prior position.
     With a -> 0 or Sigma_delta = 0 it is exactly the classical KF (DESIGN pitfall 3).
+
+    Args:
+      dt: filter period (s), a Python float (static).
+    Returns:
+      :class:`RelativeFilter` named ``"modified_kf"`` with the init/step/flat of
+      :func:`classical_kf` (same shapes).
     """
     return _make_filter(dt, inflate=True, compensate=False, name="modified_kf")
 
@@ -388,5 +523,11 @@ def bias_compensated_kf(dt: float = 0.1) -> RelativeFilter:
     The y-row noise is also correlated with the xi rows (both contain mu); that
     cross-covariance is neglected, as in the paper. Whether this filter beats the
     modified KF is measured by the relative-localization study, not assumed.
+
+    Args:
+      dt: filter period (s), a Python float (static).
+    Returns:
+      :class:`RelativeFilter` named ``"bias_compensated_kf"`` with the init/step/flat of
+      :func:`classical_kf` (same shapes).
     """
     return _make_filter(dt, inflate=False, compensate=True, name="bias_compensated_kf")

@@ -32,7 +32,17 @@ __all__ = ["RlsState", "rls"]
 
 class RlsState(NamedTuple):
     """x, P: current estimate [p, v] and covariance (4,), (4, 4); theta, P_theta: RLS
-    parameter and its (unscaled) covariance; s: accumulated delta; d_prev; k."""
+    parameter and its (unscaled) covariance; s: accumulated delta; d_prev; k.
+
+    Attributes (one pair; vmap for batches):
+      x: (4,) estimate [p_ij, v_ij] = [theta + s, xi / dt] (m, m, m/s, m/s).
+      P: (4, 4) covariance reported for metrics, blockdiag(Sigma*_0 P_theta, diag(Sigma*_1,2) / dt^2).
+      theta: (2,) RLS parameter, the initial relative position in the odometry frames (m).
+      P_theta: (2, 2) its unscaled covariance (1/m^2).
+      s: (2,) accumulated relative displacement s_k = sum_{m<=k} delta_m (m).
+      d_prev: () previous range d_{k-1} (m; NaN before the first).
+      k: () steps taken (float).
+    """
 
     x: jnp.ndarray
     P: jnp.ndarray
@@ -49,9 +59,24 @@ def rls(dt: float = 0.1) -> RelativeFilter:
     Update (phi = delta_k, t = y_k - s_{k-1}' delta_k):
       e = t - phi' theta, g = P phi / (lambda + phi' P phi),
       theta <- theta + g e, P <- (P - g phi' P) / lambda (symmetrised).
+
+    Args:
+      dt: filter period (s), a Python float (static).
+    Returns:
+      :class:`RelativeFilter` named ``"rls"`` (no ``flat`` form): init(params) -> :class:`RlsState`,
+      step(state, inputs, params) -> (:class:`RlsState`, :class:`RelInfo` with innovation
+      (1,) and S (1, 1)) for one unbatched pair.
     """
 
     def init(params: RelFilterParams) -> RlsState:
+        """theta = 0, P_theta = rls_p0 I, s = 0, no previous range.
+
+        Args:
+          params: :class:`RelFilterParams`; reads rls_p0 (), sigma_star (3,) and q's dtype.
+        Returns:
+          :class:`RlsState` of one pair (x (4,), P (4, 4), theta (2,), P_theta (2, 2), s (2,),
+          d_prev () NaN, k () 0).
+        """
         p0 = jnp.asarray(params.rls_p0)
         dtype = jnp.result_type(p0, jnp.asarray(params.q))
         P_theta = p0.astype(dtype) * jnp.eye(2, dtype=dtype)
@@ -67,6 +92,16 @@ def rls(dt: float = 0.1) -> RelativeFilter:
         )
 
     def step(state: RlsState, inputs: RelInputs, params: RelFilterParams):
+        """One RLS step; unbatched only (finiteness is tested with ``jnp.all`` over each input).
+
+        Args:
+          state: :class:`RlsState` of step k-1.
+          inputs: :class:`RelInputs` of step k: d () m, delta (2,) m, u_prev (2,) m/s^2.
+          params: :class:`RelFilterParams`; reads rls_lambda () and sigma_star (3,).
+        Returns:
+          (:class:`RlsState` of step k; :class:`RelInfo` with innovation (1,) e (m^2), S (1, 1)
+          = Sigma*_0 (lambda + phi' P phi), nis (), updated (), status ()).
+        """
         dtype = state.x.dtype
         lam = jnp.asarray(params.rls_lambda, dtype)
         sig = jnp.asarray(params.sigma_star, dtype)
@@ -122,6 +157,13 @@ def rls(dt: float = 0.1) -> RelativeFilter:
 
 
 def _cov(P_theta, sig, dt):
-    """Covariance reported for metrics: blockdiag(Sigma*_0 P_theta, diag(Sigma*_1,2) / dt^2)."""
+    """Covariance reported for metrics: blockdiag(Sigma*_0 P_theta, diag(Sigma*_1,2) / dt^2).
+
+    Args:
+      P_theta: (2, 2) RLS covariance (1/m^2); sig: (3,) Sigma* diagonal (m^4, m^2, m^2);
+      dt: filter period (s).
+    Returns:
+      (4, 4) covariance of [p, v] (m^2, m^2/s^2 blocks).
+    """
     z = jnp.zeros((2, 2), P_theta.dtype)
     return jnp.block([[sig[0] * P_theta, z], [z, jnp.diag(sig[1:]) / (dt * dt)]])

@@ -27,21 +27,39 @@ __all__ = ["UwbParams", "UwbState", "UwbInfo", "init", "sample_step", "filter_pe
 
 
 class UwbParams(NamedTuple):
-    """Algorithm 1 parameters: sigma*_uwb (gate is 3 sigma) and the EWM weight beta."""
+    """Algorithm 1 parameters: sigma*_uwb (gate is 3 sigma) and the EWM weight beta.
+
+    Attributes (alg:preprocessing_uwb; scalars, or arrays broadcast with the state):
+      sigma_star: () sigma*_uwb, the standard deviation of a raw range (m); the gate is 3 sigma*_uwb.
+      beta: () EWM weight beta of the previous kept value, in [0, 1) (dimensionless).
+    """
 
     sigma_star: float | np.ndarray = 0.10
     beta: float | np.ndarray = 0.9
 
 
 class UwbState(NamedTuple):
-    """d: last kept (smoothed) range, NaN before the first sample; n_rejected: consecutive rejections."""
+    """d: last kept (smoothed) range, NaN before the first sample; n_rejected: consecutive rejections.
+
+    Attributes (one link: shape (); a set of links or a batch: any shape S, e.g. (L,) or (M,)):
+      d: S, the last kept (smoothed) range d_{n-1} (m), NaN before the first finite sample.
+      n_rejected: S int32, consecutive gate rejections (reset to 0 on acceptance or reset).
+    """
 
     d: jnp.ndarray
     n_rejected: jnp.ndarray
 
 
 class UwbInfo(NamedTuple):
-    """Counts over the samples of one call: accepted (EWM ran), rejected (held), resets, missing (non-finite)."""
+    """Counts over the samples of one call: accepted (EWM ran), rejected (held), resets, missing (non-finite).
+
+    Attributes (int32, of the state's (broadcast) shape S; 0 or 1 from :func:`sample_step`,
+    sums over the period from :func:`filter_period`):
+      accepted: samples that passed the gate (or were the first), EWM (Line 4) ran.
+      rejected: samples outside the gate, value held (Line 5).
+      resets: rejections that re-opened the gate on the raw sample (``reset_after`` reached).
+      missing: non-finite raw samples (skipped).
+    """
 
     accepted: jnp.ndarray
     rejected: jnp.ndarray
@@ -50,11 +68,34 @@ class UwbInfo(NamedTuple):
 
 
 def init(dtype=jnp.float64) -> UwbState:
+    """The state before the first sample, for one link.
+
+    Args:
+      dtype: floating dtype of the range.
+    Returns:
+      :class:`UwbState` with d () NaN of ``dtype`` and n_rejected () int32 0 (broadcast it
+      to (L,) etc. for several links).
+    """
     return UwbState(d=jnp.full((), jnp.nan, dtype), n_rejected=jnp.zeros((), jnp.int32))
 
 
 def sample_step(state: UwbState, d_raw, params: UwbParams, reset_after: int):
-    """One raw sample through Lines 3-5 of Algorithm 1 (plus reset and missing handling)."""
+    """One raw sample through Lines 3-5 of Algorithm 1 (plus reset and missing handling).
+
+    alg:preprocessing_uwb: accept if |d^uwb_n - d_{n-1}| <= 3 sigma*_uwb (or no kept value
+    yet), then d_n = beta d_{n-1} + (1 - beta) d^uwb_n; else hold d_{n-1}.
+
+    Args:
+      state: :class:`UwbState` (d and n_rejected of any shape S).
+      d_raw: raw range d^uwb_n (m), broadcast with S (cast to ``state.d``'s dtype);
+        NaN/inf: a missing sample.
+      params: :class:`UwbParams` (sigma_star, beta: scalars or broadcast with S).
+      reset_after: consecutive rejections after which the gate re-opens (int, or an int
+        array broadcast with S).
+    Returns:
+      (:class:`UwbState` after the sample, :class:`UwbInfo` with 0/1 counts), all of the
+      broadcast shape of S and ``d_raw``.
+    """
     d_raw = jnp.asarray(d_raw, state.d.dtype)
     finite = jnp.isfinite(d_raw)
     first = ~jnp.isfinite(state.d)
@@ -79,6 +120,20 @@ def filter_period(state: UwbState, d_raw, params: UwbParams, reset_after: int):
 
     Returns (state, d_k, info) where d_k is the kept value after the period's last sample
     (Line 6-7: n dt_uwb = k dt) and info sums the per-sample counts.
+
+    The samples are scanned (``lax.scan``) over the *leading* axis of ``d_raw``; for the
+    usual 1-D ``d_raw`` of one link that is also its last axis.
+
+    Args:
+      state: :class:`UwbState` at the start of the period (fields of shape S, () for one link).
+      d_raw: (R,) + S raw ranges of the period (m), R = dt / dt_uwb samples (e.g. 20 at
+        200 Hz and dt = 0.1 s); NaN/inf: missing samples.
+      params: :class:`UwbParams`.
+      reset_after: consecutive rejections after which the gate re-opens (int).
+    Returns:
+      (:class:`UwbState` after the last sample; d_k: S, the range d_ij,k of eq:uwb_distance
+      (m, NaN before the first finite sample); :class:`UwbInfo` with fields S, summed over
+      the R samples).
     """
 
     def body(s, r):
