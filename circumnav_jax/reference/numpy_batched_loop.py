@@ -23,8 +23,10 @@ Two independent re-implementations of :func:`circumnav_jax.reference.numpy_loop.
   the covariance-intersection parts of the ci-mode DKF are NumPy as in
   :func:`numpy_reference.dkf_step_numpy`.
 
-Only the default filters (modified KF, covariance-intersection DKF) are covered, with
-failures, packet loss, adjacency, occluders (circles and boxes) and a walking target. Both
+Both take the world (truth and raw sensors) from :mod:`circumnav_jax.reference.numpy_world`,
+shared with :func:`closed_loop_numpy`; only the agents are written again. Only the default
+filters (modified KF, covariance-intersection DKF) are covered, with failures, packet loss,
+adjacency, occluders (circles and boxes) and a walking target. Both
 return the dict of :func:`closed_loop_numpy` (x_quads, x_target, u, theta, p_i0_hat), the
 batched one with a leading B axis. Imports no JAX.
 """
@@ -33,9 +35,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from circumnav_jax.reference import numpy_filters as nr
-from circumnav_jax.reference.numpy_loop import (formation_control, is_visible, oscillator_step, waypoint_reference, wrap_angle,
-                                   yaw_control)
+from circumnav_jax.reference import numpy_filters, numpy_world
+from circumnav_jax.reference.numpy_loop import formation_control, oscillator_step, wrap_angle, yaw_control
 
 __all__ = ["closed_loop_numpy_batched", "closed_loop_filterpy", "inv4", "inv3", "inv2"]
 
@@ -137,51 +138,6 @@ def _predict_cv(x, P, u, dt, q_diag):
 
 
 # --------------------------------------------------------------------------- batched pieces
-
-
-def _visible_batched(p, psi, p0, circles, boxes, fov, max_range):
-    """is_visible for p (B, N, 2), psi (B, N), p0 (B, 2): field of view, range, occluders."""
-    rel = p0[:, None] - p
-    ok = (np.abs(wrap_angle(np.arctan2(rel[..., 1], rel[..., 0]) - psi)) <= 0.5 * fov) & (
-        np.sqrt(np.sum(rel * rel, -1)) <= max_range)
-    a, ab = p[..., None, :], rel[..., None, :]  # (B, N, 1, 2): segment quad -> target
-    if len(circles):
-        c = circles[:, :2]
-        t = np.clip(np.sum((c - a) * ab, -1) / np.maximum(np.sum(ab * ab, -1), 1e-300), 0.0, 1.0)
-        hit = np.sum((a + t[..., None] * ab - c) ** 2, -1) < circles[:, 2] ** 2
-        ok &= ~np.any(hit, -1)
-    if len(boxes):
-        c, hl, hw, ang = boxes[:, :2], boxes[:, 2], boxes[:, 3], boxes[:, 4]
-        cs, sn = np.cos(ang), np.sin(ang)
-        ra, rb = a - c, a + ab - c
-        pa = np.stack([cs * ra[..., 0] + sn * ra[..., 1], -sn * ra[..., 0] + cs * ra[..., 1]], -1)
-        pb = np.stack([cs * rb[..., 0] + sn * rb[..., 1], -sn * rb[..., 0] + cs * rb[..., 1]], -1)
-        d = pb - pa
-        half = np.stack([hl, hw], -1)
-        nz = np.abs(d) > 1e-300
-        dd = np.where(nz, d, 1.0)
-        t1, t2 = (-half - pa) / dd, (half - pa) / dd
-        inside = np.abs(pa) < half
-        lo = np.where(nz, np.minimum(t1, t2), np.where(inside, -np.inf, np.inf))
-        hi = np.where(nz, np.maximum(t1, t2), np.where(inside, np.inf, -np.inf))
-        hit = (np.maximum(lo.max(-1), 0.0) < np.minimum(hi.min(-1), 1.0)) & (hl > 0) & (hw > 0)
-        ok &= ~np.any(hit, -1)
-    return ok
-
-
-def _stereo_batched(pq, pt, psi, nzk, alive, circles, boxes, st):
-    """q_i0 = p_i - p_0 + sigma(range) noise where visible (NaN elsewhere), R_q = sigma(q)^2 I
-    (identity where not visible); sigma(q) = sigma0 + k_range ||q||^2."""
-    vis = _visible_batched(pq, psi, pt, circles, boxes, st["fov"], st["max_range"]) & alive
-    rel = pq - pt[:, None]
-    q = rel + (st["sigma0"] + st["k_range"] * np.sum(rel * rel, -1))[..., None] * nzk
-    q[~vis] = np.nan
-    s = st["sigma0"] + st["k_range"] * np.sum(q * q, -1)
-    Rq = np.zeros(q.shape + (2,))
-    r = np.where(vis, s * s, 1.0)
-    Rq[..., 0, 0] = r
-    Rq[..., 1, 1] = r
-    return q, Rq, vis
 
 
 def _uwb_period_batched(d, n_rej, raw, sigma_star, beta, reset_after):
@@ -345,25 +301,22 @@ def _formation_batched(theta, th_j, mask_j, p_i0, v_i0, p_ij, v_ij, cp, dt):
 
 
 def _setup(scenario, params, cl):
-    dt, N = scenario.dt, scenario.n_agents
-    nbr = np.array([[j for j in range(N) if j != i] for i in range(N)], dtype=np.intp).reshape(N, N - 1)
-    links = [(i, j) for i in range(N) for j in range(i + 1, N)]
+    """The agents' constants (the world's are in ``world``, :func:`numpy_world.make_world`)."""
+    world = numpy_world.make_world(scenario, params, cl)
+    dt, N, nbr = world.dt, world.n_agents, world.nbr
+    links = [(int(a), int(b)) for a, b in world.links]
     link_of = np.array([[links.index((min(i, j), max(i, j))) for j in nbr[i]] for i in range(N)],
                        dtype=np.intp).reshape(N, N - 1)
-    fail = np.asarray(cl.fail_time, float)
     hear_full = np.asarray(cl.comm.adjacency) > 0
     loss_full = np.broadcast_to(np.asarray(cl.comm.loss, float), (N, N))
     rows = np.arange(N)[:, None]
     fp = params.filt
     return dict(
-        dt=dt, N=N, M=N - 1, R=scenario.uwb_ratio, nbr=nbr, links=np.array(links, np.intp).reshape(-1, 2),
-        link_of=link_of, fail=fail, present=fail > 0, timeout=np.ceil(_f(cl.comm.timeout_s) / dt),
+        world=world, dt=dt, N=N, M=N - 1, nbr=nbr, links=links, link_of=link_of, present=world.present,
+        timeout=np.ceil(_f(cl.comm.timeout_s) / dt),
         hear=hear_full, loss=loss_full, hear_nb=hear_full[rows, nbr], loss_nb=loss_full[rows, nbr],
-        circles=np.asarray(cl.occluders.circles, float).reshape(-1, 3),
-        boxes=np.asarray(cl.occluders.boxes, float).reshape(-1, 5),
         qd=np.asarray(cl.dkf.q, float), eps=_f(cl.dkf.epsilon),
         cp={k: _f(v) for k, v in cl.control._asdict().items()},
-        st={k: _f(v) for k, v in cl.stereo._asdict().items()},
         fp={"q": np.asarray(fp.q, float), "sigma_star": np.asarray(fp.sigma_star, float),
             "sigma_delta": np.asarray(fp.sigma_delta, float), "a": _f(fp.a)},
         never=10 ** 6,
@@ -387,41 +340,31 @@ def closed_loop_numpy_batched(noise, scenario, params, cl, n_steps: int | None =
     theta (B, T, N), p_i0_hat (B, T, N, 2).
     """
     s = _setup(scenario, params, cl)
-    dt, N, M, Rs, nbr, never = s["dt"], s["N"], s["M"], s["R"], s["nbr"], s["never"]
+    world, dt, N, M, nbr, never = s["world"], s["dt"], s["N"], s["M"], s["nbr"], s["never"]
     T = n_steps or scenario.n_steps
     fields = noise if isinstance(noise, dict) else noise._asdict()
     nz = {k: np.asarray(v, float) for k, v in fields.items()}
     B = nz["w0"].shape[0]
-    ns, path, cp, fp = params.noise, cl.path, s["cp"], s["fp"]
-    accel, jitter, uwb_sigma, vio = _f(ns.accel_sigma), _f(path.jitter), _f(ns.uwb_sigma), _f(ns.vio_sigma)
+    cp, fp = s["cp"], s["fp"]
     uwb_star, uwb_beta = _f(params.uwb.sigma_star), _f(params.uwb.beta)
-    present, fail, timeout = s["present"], s["fail"], s["timeout"]
-    la, lb = s["links"][:, 0], s["links"][:, 1]
+    present, timeout = s["present"], s["timeout"]
+    L = len(s["links"])
     rows = np.arange(N)[:, None]
     diag = np.arange(N)
 
-    def stereo(pq, pt, psi, nzk, alive):
-        return _stereo_batched(pq, pt, psi, nzk, alive, s["circles"], s["boxes"], s["st"])
-
-    # initial state
-    p0, v0 = waypoint_reference(0.0, path.waypoints, _f(path.speed))
-    xt = np.broadcast_to(np.concatenate([p0, v0]), (B, 4)).copy()
-    ang, rad = np.asarray(cl.init_angle, float), np.asarray(cl.init_radius, float)
-    pq0 = np.where(present[:, None], p0 + rad[:, None] * np.stack([np.cos(ang), np.sin(ang)], -1),
-                   1e3 * (1.0 + np.arange(N))[:, None] * np.array([1.0, 0.0]))
-    xq = np.broadcast_to(np.concatenate([pq0, np.broadcast_to(v0, (N, 2))], -1), (B, N, 4)).copy()
-    psi = np.broadcast_to(np.arctan2(p0[1] - pq0[:, 1], p0[0] - pq0[:, 0]), (B, N)).copy()
-    q0, Rq0, vis0 = stereo(xq[..., :2], xt[:, :2], psi, nz["stereo"][:, 0], np.broadcast_to(present, (B, N)))
+    # initial state: the world's, then the agents'
+    w0 = numpy_world.initial_world(world, nz)
+    xq, xt, psi = w0.xq, w0.xt, w0.psi
     s0 = _f(cl.rel_init_sigma)
     rx_ = np.zeros((B, N, M, 4))
-    rx_[..., :2] = xq[:, :, None, :2] - xq[:, nbr, :2] + s0 * nz["rel0"]
+    rx_[..., :2] = w0.p_rel
     rP = np.broadcast_to(np.diag([s0 ** 2, s0 ** 2, 1.0, 1.0]), (B, N, M, 4, 4)).copy()
     rd = np.full((B, N, M), np.nan)
     rk = np.zeros((B, N, M))
     dx = np.zeros((B, N, 4))
-    dx[..., :2] = np.where(vis0[..., None], q0, 0.0)
+    dx[..., :2] = np.where(w0.vis[..., None], w0.q, 0.0)
     dP = np.zeros((B, N, 4, 4))
-    pv = np.where(vis0, Rq0[..., 0, 0], 25.0)
+    pv = np.where(w0.vis, w0.Rq[..., 0, 0], 25.0)
     dP[..., 0, 0] = dP[..., 1, 1] = pv
     dP[..., 2, 2] = dP[..., 3, 3] = 1.0
     theta = np.arctan2(dx[..., 1], dx[..., 0])
@@ -430,36 +373,19 @@ def closed_loop_numpy_batched(noise, scenario, params, cl, n_steps: int | None =
     ptab = np.broadcast_to(theta[:, None, :], (B, N, N)).copy()
     page = np.broadcast_to(np.where(present, 0, never), (B, N, N)).copy()
     u_rx = np.zeros((B, N, M, 2))
-    uwb_d = np.full((B, len(la)), np.nan)
-    uwb_n = np.zeros((B, len(la)), np.int32)
+    uwb_d = np.full((B, L), np.nan)
+    uwb_n = np.zeros((B, L), np.int32)
     out = {"x_quads": np.empty((B, T, N, 4)), "x_target": np.empty((B, T, 4)), "u": np.empty((B, T, N, 2)),
            "theta": np.empty((B, T, N)), "p_i0_hat": np.empty((B, T, N, 2))}
-    frac = np.arange(1, Rs + 1) / Rs  # (R,): UWB samples through the period
     dth = 2 * np.pi * dt / cp["period"]
 
     for k in range(T):
-        t_new = (k + 1) * dt
-        alive = present & (t_new < fail)
-        # 1. truth
-        xq_new = np.empty_like(xq)
-        xq_new[..., :2] = np.where(alive[:, None], xq[..., :2] + dt * xq[..., 2:], xq[..., :2])
-        xq_new[..., 2:] = np.where(alive[:, None], xq[..., 2:] + dt * (u + accel * nz["w"][:, k]), 0.0)
-        pr, vr = waypoint_reference(t_new - dt, path.waypoints, _f(path.speed))
-        u0 = _f(path.kp) * (pr - xt[:, :2]) + _f(path.kv) * (vr - xt[:, 2:])
-        xt_new = np.concatenate([xt[:, :2] + dt * xt[:, 2:], xt[:, 2:] + dt * (u0 + jitter * nz["w0"][:, k])], -1)
-        # 2. sensors: UWB through Algorithm 1, VIO, stereo
-        link_alive = alive[la] & alive[lb]
-        pa = xq[:, la, :2] - xq[:, lb, :2]
-        pb = xq_new[:, la, :2] - xq_new[:, lb, :2]
-        px = pa[..., 0, None] + frac * (pb - pa)[..., 0, None]  # (B, L, R): p_ab at each sample time
-        py = pa[..., 1, None] + frac * (pb - pa)[..., 1, None]
-        raw = np.sqrt(px * px + py * py) + uwb_sigma * nz["gauss"][:, k] + nz["outlier"][:, k]
-        raw[:, ~link_alive] = np.nan
-        d_link = _uwb_period_batched(uwb_d, uwb_n, raw, uwb_star, uwb_beta, scenario.uwb_reset_after)
-        d_link[:, ~link_alive] = np.nan
-        delta = xq_new[..., :2] - xq[..., :2] + vio * nz["mu"][:, k]
-        alive_b = np.broadcast_to(alive, (B, N))
-        q, Rq, _ = stereo(xq_new[..., :2], xt_new[:, :2], psi, nz["stereo"][:, k + 1], alive_b)
+        # 1.-2. the world: truth and raw sensors
+        ws = numpy_world.world_step(world, xq, xt, u, psi, nz, k)
+        alive, xq_new, xt_new, delta, q, Rq = ws.alive, ws.xq, ws.xt, ws.delta, ws.q, ws.Rq
+        # UWB through Algorithm 1
+        d_link = _uwb_period_batched(uwb_d, uwb_n, ws.raw, uwb_star, uwb_beta, scenario.uwb_reset_after)
+        d_link[:, ~ws.link_alive] = np.nan
         # 3. messages: DKF priors (eq:predictDKF) and phase tables; delivery
         xpr, Ppr = _predict_cv(dx, dP, u, dt, s["qd"])
         msg_tab = ptab.copy()
@@ -538,53 +464,31 @@ def closed_loop_filterpy(noise, scenario, params, cl, n_steps: int | None = None
     from filterpy.kalman import KalmanFilter
 
     s = _setup(scenario, params, cl)
-    dt, N, M, Rs, nbr, never = s["dt"], s["N"], s["M"], s["R"], s["nbr"], s["never"]
+    world, dt, N, M, nbr, never = s["world"], s["dt"], s["N"], s["M"], s["nbr"], s["never"]
     T = n_steps or scenario.n_steps
     fields = noise if isinstance(noise, dict) else noise._asdict()
     nz = {k: np.asarray(v, float) for k, v in fields.items()}
-    ns, path, fp, st = params.noise, cl.path, s["fp"], s["st"]
+    nz1 = {k: v[None] for k, v in nz.items()}  # one trial for the world
+    fp = s["fp"]
     cpf = type("CP", (), dict(s["cp"]))
-    present, fail, timeout, hear, loss = s["present"], s["fail"], s["timeout"], s["hear"], s["loss"]
-    links = [tuple(int(v) for v in ln) for ln in s["links"]]
-    link_of = s["link_of"]
-    circles, boxes = s["circles"], s["boxes"]
+    present, timeout, hear, loss = s["present"], s["timeout"], s["hear"], s["loss"]
+    links, link_of = s["links"], s["link_of"]
     A = np.block([[np.eye(2), dt * np.eye(2)], [np.zeros((2, 2)), np.eye(2)]])
     Bm = np.vstack([np.zeros((2, 2)), dt * np.eye(2)])
     Qrel, Qd = np.diag(fp["q"]), np.diag(s["qd"])
     C = np.hstack([np.eye(2), np.zeros((2, 2))])
     Sstar, Sdel = np.diag(fp["sigma_star"]), np.diag(fp["sigma_delta"])
 
-    def sig(q):
-        return st["sigma0"] + st["k_range"] * float(q @ q)
-
-    def stereo(pq, pt, psi, nzk, alive):
-        q = np.full((N, 2), np.nan)
-        Rq = np.broadcast_to(np.eye(2), (N, 2, 2)).copy()
-        vis = np.zeros(N, bool)
-        for i in range(N):
-            vis[i] = alive[i] and is_visible(pq[i], psi[i], pt, circles, boxes, st["fov"], st["max_range"])
-            if vis[i]:
-                rel = pq[i] - pt
-                q[i] = rel + sig(rel) * nzk[i]
-                Rq[i] = sig(q[i]) ** 2 * np.eye(2)
-        return q, Rq, vis
-
-    # initial state
-    p0, v0 = waypoint_reference(0.0, path.waypoints, _f(path.speed))
-    xt = np.concatenate([p0, v0])
-    ang, rad = np.asarray(cl.init_angle, float), np.asarray(cl.init_radius, float)
-    pq0 = np.array([p0 + rad[i] * np.array([np.cos(ang[i]), np.sin(ang[i])]) if present[i]
-                    else 1e3 * (1.0 + i) * np.array([1.0, 0.0]) for i in range(N)])
-    xq = np.concatenate([pq0, np.broadcast_to(v0, (N, 2))], -1)
-    psi = np.arctan2(p0[1] - pq0[:, 1], p0[0] - pq0[:, 0])
-    q0, Rq0, vis0 = stereo(pq0, xt[:2], psi, nz["stereo"][0], present)
+    # initial state: the world's, then the agents'
+    w0 = numpy_world.trial(numpy_world.initial_world(world, nz1))
+    xq, xt, psi, q0, Rq0, vis0 = w0.xq, w0.xt, w0.psi, w0.q, w0.Rq, w0.vis
     s0 = _f(cl.rel_init_sigma)
     kfs = []  # kfs[i][m]: agent i's filter of neighbour nbr[i][m]
     for i in range(N):
         row = []
-        for m, j in enumerate(nbr[i]):
+        for m in range(M):
             f = KalmanFilter(dim_x=4, dim_z=3, dim_u=2)
-            f.x = np.concatenate([xq[i, :2] - xq[j, :2] + s0 * nz["rel0"][i, m], [0.0, 0.0]])[:, None]
+            f.x = np.concatenate([w0.p_rel[i, m], [0.0, 0.0]])[:, None]
             f.P = np.diag([s0 ** 2, s0 ** 2, 1.0, 1.0])
             row.append(f)
         kfs.append(row)
@@ -604,30 +508,13 @@ def closed_loop_filterpy(noise, scenario, params, cl, n_steps: int | None = None
     out = {k: [] for k in _OUT_KEYS}
 
     for k in range(T):
-        t_new = (k + 1) * dt
-        alive = present & (t_new < fail)
-        xq_new = xq.copy()
-        for i in range(N):
-            if alive[i]:
-                xq_new[i] = np.concatenate([xq[i, :2] + dt * xq[i, 2:],
-                                            xq[i, 2:] + dt * (u[i] + _f(ns.accel_sigma) * nz["w"][k, i])])
-            else:
-                xq_new[i] = np.concatenate([xq[i, :2], [0.0, 0.0]])
-        pr, vr = waypoint_reference(t_new - dt, path.waypoints, _f(path.speed))
-        u0 = _f(path.kp) * (pr - xt[:2]) + _f(path.kv) * (vr - xt[2:])
-        xt_new = np.concatenate([xt[:2] + dt * xt[2:], xt[2:] + dt * (u0 + _f(path.jitter) * nz["w0"][k])])
-        raw = np.full((len(links), Rs), np.nan)
-        for li, (a, b) in enumerate(links):
-            if alive[a] and alive[b]:
-                pa, pb = xq[a, :2] - xq[b, :2], xq_new[a, :2] - xq_new[b, :2]
-                for r in range(Rs):
-                    p = pa + (r + 1) / Rs * (pb - pa)
-                    raw[li, r] = np.linalg.norm(p) + _f(ns.uwb_sigma) * nz["gauss"][k, li, r] + nz["outlier"][k, li, r]
-        uwb_d, uwb_n, d_link, _ = nr.uwb_filter_period_numpy(uwb_d, uwb_n, raw, _f(params.uwb.sigma_star),
-                                                             _f(params.uwb.beta), scenario.uwb_reset_after)
-        d_link = np.where([alive[a] and alive[b] for a, b in links], d_link, np.nan)
-        delta = xq_new[:, :2] - xq[:, :2] + _f(ns.vio_sigma) * nz["mu"][k]
-        q, Rq, _ = stereo(xq_new[:, :2], xt_new[:2], psi, nz["stereo"][k + 1], alive)
+        # the world: truth and raw sensors (one trial)
+        ws = numpy_world.trial(numpy_world.world_step(world, xq[None], xt[None], u[None], psi[None], nz1, k))
+        alive, xq_new, xt_new, delta, q, Rq = ws.alive, ws.xq, ws.xt, ws.delta, ws.q, ws.Rq
+        # UWB through Algorithm 1
+        uwb_d, uwb_n, d_link, _ = numpy_filters.uwb_filter_period_numpy(uwb_d, uwb_n, ws.raw, _f(params.uwb.sigma_star),
+                                                                        _f(params.uwb.beta), scenario.uwb_reset_after)
+        d_link = np.where(ws.link_alive, d_link, np.nan)
         # DKF priors by filterpy (eq:predictDKF), broadcast with the phase tables
         priors = []
         for i in range(N):

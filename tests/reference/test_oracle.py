@@ -123,11 +123,13 @@ def test_status_codes_agree():
     assert set(nr.NUMPY_FILTERS) == set(rf.FILTERS)
 
 
-def test_numpy_reference_imports_no_jax():
+@pytest.mark.parametrize("module", ["numpy_filters", "numpy_world", "numpy_loop", "numpy_batched_loop"])
+def test_numpy_reference_imports_no_jax(module):
     import ast
+    import importlib
     import inspect
 
-    tree = ast.parse(inspect.getsource(nr))
+    tree = ast.parse(inspect.getsource(importlib.import_module(f"circumnav_jax.reference.{module}")))
     names = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
