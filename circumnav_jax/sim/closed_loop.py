@@ -44,7 +44,9 @@ from circumnav_jax.sim.open_loop import StereoParams
 from circumnav_jax.agent.topology import link_table, neighbour_table
 from circumnav_jax.sim.scenario import Params, Scenario
 
-__all__ = ["REMAT_SAVED", "TargetPath", "CommParams", "ClosedLoopParams", "default_closed_loop_params", "waypoint_reference", "LoopRecord", "LoopNoise", "draw_step_noise", "draw_loop_noise", "simulate_closed_loop", "run_closed_loop"]
+__all__ = ["REMAT_SAVED", "TargetPath", "CommParams", "ClosedLoopParams", "default_closed_loop_params",
+           "waypoint_reference", "LoopRecord", "LoopNoise", "draw_step_noise", "draw_loop_noise",
+           "simulate_closed_loop", "run_closed_loop"]
 
 
 # Under ``remat=True`` reverse mode stores, besides each step's carry, these named values of

@@ -37,7 +37,8 @@ from circumnav_jax.estimation import uwb_preprocessing
 from circumnav_jax.sim import dynamics, sensors, visibility
 from circumnav_jax.sim.scenario import Params, Scenario
 
-__all__ = ["TargetParams", "StereoParams", "OpenLoopParams", "default_open_loop_params", "target_script", "stereo_sigma", "OpenLoopTrajectory", "stereo_measurements", "simulate_open_loop"]
+__all__ = ["TargetParams", "StereoParams", "OpenLoopParams", "default_open_loop_params", "target_script",
+           "stereo_sigma", "OpenLoopTrajectory", "stereo_measurements", "simulate_open_loop"]
 
 
 class TargetParams(NamedTuple):

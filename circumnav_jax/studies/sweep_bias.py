@@ -11,7 +11,6 @@ the other rows are flat in ``a`` by construction (a check, not a result).
 
 from __future__ import annotations
 
-import json
 import os
 import time
 
@@ -19,6 +18,7 @@ import numpy as np
 
 from circumnav_jax.experiment import metrics, sweep
 from circumnav_jax.studies.output import write_results
+from circumnav_jax.studies.registry import SWEEP_STUDIES
 
 __all__ = ["run"]
 
@@ -35,7 +35,8 @@ def run(out_dir: str, a_values=None, vio_values=None, trials: int = 100, seed: i
     spec = sweep.SweepSpec("relative-localization", {"a": a_values, "vio_sigma": vio_values}, trials, seed,
                            grid_rows=1, trial_chunk=trial_chunk)
     store = os.path.join(out_dir, "sweep.zarr")
-    r = sweep.run_sweep(spec, store, scenario=scenario, params=params, progress=progress, scheduler=scheduler)
+    r = sweep.run_sweep(spec, store, study=SWEEP_STUDIES[spec.study], scenario=scenario, params=params,
+                        progress=progress, scheduler=scheduler)
     ds = sweep.open_sweep(store)
     methods = [str(m) for m in ds["method"].values]
     rmse = np.sqrt(ds["mse_steady"].mean("trial").values)  # (a, vio, method)

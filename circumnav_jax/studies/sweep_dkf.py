@@ -3,7 +3,7 @@
 A grid over ``epsilon`` (the DKF's consensus gain, 0 < epsilon < 1; the paper gives no value,
 the dkf-occlusion study uses 0.5) and ``occlusion_fraction`` (the share of the circle, seen
 from the target, that the box hides; the study's box hides 0.229, about 6.9 s of each 30 s
-revolution; see :mod:`circumnav_jax.experiment.sweep` for the geometry) x M trials of the dkf-occlusion
+revolution; see :mod:`circumnav_jax.studies.dkf_occlusion.sweep` for the geometry) x M trials of the dkf-occlusion
 study's *walking* variant (the harder one: the target turns while hidden), run by
 :func:`circumnav_jax.experiment.sweep.run_sweep` into a resumable Zarr store. For every method it writes
 heatmaps of the occluded RMSE, line plots against the occlusion fraction with 95 % CI bands
@@ -15,7 +15,6 @@ the report lists the methods found exactly flat (a check of the sweep, not a res
 
 from __future__ import annotations
 
-import json
 import os
 import time
 
@@ -24,6 +23,7 @@ import numpy as np
 from circumnav_jax.experiment import sweep
 from circumnav_jax.studies.output import pyplot, save
 from circumnav_jax.studies.output import write_results
+from circumnav_jax.studies.registry import SWEEP_STUDIES
 
 __all__ = ["run", "EPSILON", "FRACTION", "LABELS"]
 
@@ -56,7 +56,8 @@ def run(out_dir: str, eps_values=None, frac_values=None, trials: int = 100, seed
     spec = sweep.SweepSpec("dkf-occlusion", {"epsilon": eps, "occlusion_fraction": frac}, trials, seed,
                            grid_rows=1, trial_chunk=trial_chunk)
     store = os.path.join(out_dir, "sweep.zarr")
-    r = sweep.run_sweep(spec, store, scenario=scenario, params=params, progress=progress, scheduler=scheduler)
+    r = sweep.run_sweep(spec, store, study=SWEEP_STUDIES[spec.study], scenario=scenario, params=params,
+                        progress=progress, scheduler=scheduler)
     ds = sweep.open_sweep(store)
     methods = [str(m) for m in ds["method"].values]
     occ = np.moveaxis(ds["mse_occluded"].values, 2, -1)  # (eps, frac, method, trial)

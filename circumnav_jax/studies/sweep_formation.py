@@ -29,6 +29,7 @@ import numpy as np
 from circumnav_jax.experiment import metrics, sweep
 from circumnav_jax.studies.output import pyplot, save
 from circumnav_jax.studies.output import write_results
+from circumnav_jax.studies.registry import SWEEP_STUDIES
 
 __all__ = ["run", "GRIDS"]
 
@@ -68,8 +69,8 @@ def run(out_dir: str, grids: dict | None = None, trials: int = 32, seed: int = 0
         spec = sweep.SweepSpec("circumnavigation", {px: vx, py: vy}, trials, seed, grid_rows=1,
                                trial_chunk=trial_chunk)
         store = os.path.join(out_dir, f"{gname}.zarr")
-        sweeps[gname] = sweep.run_sweep(spec, store, scenario=scenario, params=params, progress=progress,
-                                        scheduler=scheduler)
+        sweeps[gname] = sweep.run_sweep(spec, store, study=SWEEP_STUDIES[spec.study], scenario=scenario,
+                                        params=params, progress=progress, scheduler=scheduler)
         ds = sweep.open_sweep(store)
         s = _grid_summary(ds)
         defaults = json.loads(ds.attrs["defaults"])

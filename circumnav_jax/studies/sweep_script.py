@@ -5,9 +5,9 @@ from __future__ import annotations
 
 
 def main(study_module: str, default_trials: int, argv: list[str]) -> int:
-    from circumnav_jax.cli.main import _setup
+    from circumnav_jax.experiment.jax_setup import configure
 
-    _setup()  # float64, one JAX host device per core (the blocks' trials are split over them)
+    configure()  # float64, one JAX host device per core (the blocks' trials are split over them)
     import importlib
 
     mod = importlib.import_module(f"circumnav_jax.studies.{study_module}")

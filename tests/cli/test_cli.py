@@ -92,6 +92,21 @@ def test_bad_arguments_give_clear_errors(capsys):
     assert "invalid choice" in capsys.readouterr().err
 
 
+def test_sweep_and_tune_list_their_parameters_and_name_unknown_studies(capsys):
+    from circumnav_jax.cli import commands
+    from circumnav_jax.studies.registry import SWEEP_STUDIES
+
+    assert set(commands.SWEEP_STUDIES) == set(SWEEP_STUDIES)  # the parser's choices are the registry's studies
+    assert cli.main(["sweep", "dkf-occlusion", "--list-params"]) == 0
+    names = {line.split()[0] for line in capsys.readouterr().out.splitlines()}
+    assert {"occlusion_fraction", "epsilon", "dkf_q_vel"} <= names and "kp" not in names
+    assert cli.main(["tune", "--list-params"]) == 0
+    out = capsys.readouterr().out
+    assert "k_rho" in out and "(alias krho)" in out
+    assert cli.main(["tune", "--scenario", "nope", "--steps", "1"]) == 2
+    assert "unknown tuning scenario 'nope'; available: circumnavigation" in capsys.readouterr().err
+
+
 def test_quick_run_reproduces_the_bias_ranking(quick_run):
     """The paper's claim at 100 trials: the modified KF beats the classical KF after burn-in
     (paired 95 % CI below zero; the effect is ~0.08 m against a CI half-width of ~0.005 m),

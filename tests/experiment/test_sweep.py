@@ -7,6 +7,9 @@ import pytest
 from circumnav_jax.experiment import sweep
 from circumnav_jax.sim.scenario import Scenario, default_params
 from circumnav_jax.studies import relative_localization as rl
+from circumnav_jax.studies.registry import SWEEP_STUDIES
+
+RL = SWEEP_STUDIES["relative-localization"]
 
 SC = Scenario(n_agents=2, n_steps=200, dt=0.1, burn_in_s=5.0)
 GRID = {"a": np.linspace(0.01, 0.5, 3), "vio_sigma": np.array([0.005, 0.01])}
@@ -14,22 +17,23 @@ METRICS = ("mse_steady", "radial_steady", "nees_steady", "nis_steady")
 
 
 def test_parse_param():
-    n, v = sweep.parse_param("a=0.01:0.5:20")
+    n, v = sweep.parse_param("a=0.01:0.5:20", RL)
     assert n == "a" and v.size == 20 and v[0] == 0.01 and v[-1] == 0.5
-    n, v = sweep.parse_param("vio_sigma=0.005,0.01")
+    n, v = sweep.parse_param("vio_sigma=0.005,0.01", RL)
     np.testing.assert_array_equal(v, [0.005, 0.01])
     for bad in ("a", "nope=1,2", "a=1:2", "a=x,y", "a=0:1:0", "a=nan"):
         with pytest.raises(ValueError):
-            sweep.parse_param(bad)
+            sweep.parse_param(bad, RL)
 
 
 @pytest.fixture(scope="module")
 def full_and_resumed(tmp_path_factory):
     d = tmp_path_factory.mktemp("sweeps")
     spec = sweep.SweepSpec("relative-localization", GRID, trials=5, seed=2, grid_rows=2, trial_chunk=3)
-    full = sweep.run_sweep(spec, str(d / "full.zarr"), scenario=SC, progress=False)
-    part = sweep.run_sweep(spec, str(d / "resumed.zarr"), scenario=SC, progress=False, max_blocks=2)  # "crash"
-    rest = sweep.run_sweep(spec, str(d / "resumed.zarr"), scenario=SC, progress=False)
+    full = sweep.run_sweep(spec, str(d / "full.zarr"), study=RL, scenario=SC, progress=False)
+    part = sweep.run_sweep(spec, str(d / "resumed.zarr"), study=RL, scenario=SC, progress=False,
+                           max_blocks=2)  # "crash"
+    rest = sweep.run_sweep(spec, str(d / "resumed.zarr"), study=RL, scenario=SC, progress=False)
     return d, spec, full, part, rest
 
 
@@ -59,7 +63,7 @@ def test_sweep_values_are_the_study_trial_at_each_grid_point(full_and_resumed):
 def test_block_sizes_do_not_change_the_numbers(full_and_resumed, tmp_path):
     d, spec, *_ = full_and_resumed
     other = spec._replace(grid_rows=1, trial_chunk=5)
-    sweep.run_sweep(other, str(tmp_path / "other.zarr"), scenario=SC, progress=False)
+    sweep.run_sweep(other, str(tmp_path / "other.zarr"), study=RL, scenario=SC, progress=False)
     a, b = sweep.open_sweep(str(d / "full.zarr")), sweep.open_sweep(str(tmp_path / "other.zarr"))
     for m in METRICS:  # same draws; only XLA's vector width may differ between block shapes
         np.testing.assert_allclose(a[m].values, b[m].values, rtol=1e-12, atol=1e-14)
@@ -68,7 +72,7 @@ def test_block_sizes_do_not_change_the_numbers(full_and_resumed, tmp_path):
 def test_a_different_sweep_in_the_same_store_is_refused(full_and_resumed):
     d, spec, *_ = full_and_resumed
     with pytest.raises(ValueError, match="different sweep"):
-        sweep.run_sweep(spec._replace(trials=6), str(d / "full.zarr"), scenario=SC, progress=False)
+        sweep.run_sweep(spec._replace(trials=6), str(d / "full.zarr"), study=RL, scenario=SC, progress=False)
 
 
 def test_a_local_dask_cluster_gives_identical_numbers(full_and_resumed, tmp_path):
@@ -77,11 +81,32 @@ def test_a_local_dask_cluster_gives_identical_numbers(full_and_resumed, tmp_path
     d, spec, *_ = full_and_resumed
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
             Client(cluster) as client:
-        r = sweep.run_sweep(spec, str(tmp_path / "dask.zarr"), scenario=SC, progress=False, scheduler=client)
+        r = sweep.run_sweep(spec, str(tmp_path / "dask.zarr"), study=RL, scenario=SC, progress=False, scheduler=client)
     assert r["complete"] and r["blocks_computed_now"] == 4
     a, b = sweep.open_sweep(str(d / "full.zarr")), sweep.open_sweep(str(tmp_path / "dask.zarr"))
     for m in METRICS:
         np.testing.assert_array_equal(a[m].values, b[m].values)
+
+
+def test_the_adapter_is_named_hashed_by_name_and_pickles():
+    import cloudpickle
+
+    from circumnav_jax.studies.registry import sweep_study
+
+    assert set(SWEEP_STUDIES) == {"relative-localization", "dkf-occlusion", "circumnavigation"}
+    assert all(s.name == n for n, s in SWEEP_STUDIES.items())
+    back = cloudpickle.loads(cloudpickle.dumps(RL))  # what a Dask worker receives
+    assert back == RL and hash(back) == hash(RL) and back.name == "relative-localization"
+    assert sorted(back.parameters) == sweep.parameters(RL)
+    with pytest.raises(ValueError, match="sweeps support"):
+        sweep_study("nope")
+
+
+def test_the_spec_and_the_adapter_must_name_the_same_study(tmp_path):
+    spec = sweep.SweepSpec("relative-localization", GRID, trials=2)
+    with pytest.raises(ValueError, match="adapter"):
+        sweep.run_sweep(spec, str(tmp_path / "x.zarr"), study=SWEEP_STUDIES["dkf-occlusion"], scenario=SC)
+    assert not (tmp_path / "x.zarr").exists()
 
 
 def test_sweep_bias_study_writes_figures_and_table(tmp_path):

@@ -1,4 +1,5 @@
-"""Gain tuning through the closed loop (circumnav_jax.experiment.tuning), at small size.
+"""Gain tuning through the closed loop (circumnav_jax.experiment.tuning), at small size, on the
+circumnavigation study's tuning problem; the tuned-parameter file (circumnav_jax.agent.tuned_file).
 
 One Tuner (every tunable parameter, a 3 s horizon, 4 trials) is compiled once for the module
 and serves the finite-difference check, the grid-search comparison and the resume test.
@@ -10,7 +11,10 @@ import jax
 import numpy as np
 import pytest
 
+from circumnav_jax.agent import tuned_file as tf
 from circumnav_jax.experiment import tuning as tu
+from circumnav_jax.studies.circumnavigation import tuning as cnt
+from circumnav_jax.studies.registry import TUNING_STUDIES, tuning_study
 
 HORIZON_S = 3.0
 TRIALS = 4
@@ -18,7 +22,7 @@ TRIALS = 4
 
 @pytest.fixture(scope="module")
 def tuner():
-    return tu.Tuner(tu.problem(horizon_s=HORIZON_S), tuple(tu.TUNABLE), TRIALS)
+    return tu.Tuner(cnt.problem(horizon_s=HORIZON_S), tuple(tu.TUNABLE), TRIALS)
 
 
 def test_gradient_matches_central_differences(tuner):
@@ -71,21 +75,24 @@ def test_interrupted_tuning_resumes_identically(tuner, tmp_path):
     curve, chosen step and tuned values as an uninterrupted run."""
     cfg = tu.TuneConfig(names=tuner.names, horizon_s=HORIZON_S, steps=6, trials=TRIALS, validation_trials=TRIALS,
                         test_trials=TRIALS, eval_every=2, patience=10, learning_rate=0.1)
-    full = tu.tune(cfg, out=str(tmp_path / "full.json"), progress=False, tuner=tuner, evaluate_variants=False)
+    full = tu.tune(cfg, cnt.TUNING, out=str(tmp_path / "full.json"), progress=False, tuner=tuner,
+                   evaluate_variants=False)
     part = tmp_path / "part.json"
-    r = tu.tune(cfg, out=str(part), progress=False, tuner=tuner, evaluate_variants=False, stop_after=3)
+    r = tu.tune(cfg, cnt.TUNING, out=str(part), progress=False, tuner=tuner, evaluate_variants=False, stop_after=3)
     assert r == {"interrupted_at": 3} and not part.exists()
-    resumed = tu.tune(cfg, out=str(part), progress=False, tuner=tuner, evaluate_variants=False)
+    resumed = tu.tune(cfg, cnt.TUNING, out=str(part), progress=False, tuner=tuner, evaluate_variants=False)
     assert resumed["resumed_from"] == 2
     assert resumed["loss_curve"] == full["loss_curve"]
     assert resumed["values"] == full["values"] and resumed["best_step"] == full["best_step"]
     assert resumed["heldout_improvement"] == full["heldout_improvement"]
     # the file is complete and loadable; a different configuration refuses the checkpoint
-    d = tu.load_tuned(str(part))
+    d = tf.load_tuned(str(part))
     assert d["provenance"]["fingerprint"] == cfg.fingerprint() and d["config"]["steps"] == 6
     with pytest.raises(ValueError, match="different tuning configuration"):
-        tu.tune(tu.TuneConfig(**{**cfg.__dict__, "steps": 7}), out=str(part), progress=False, tuner=tuner,
-                evaluate_variants=False)
+        tu.tune(tu.TuneConfig(**{**cfg.__dict__, "steps": 7}), cnt.TUNING, out=str(part), progress=False,
+                tuner=tuner, evaluate_variants=False)
+    with pytest.raises(ValueError, match="tunes on"):  # the configuration names the study it tunes on
+        tu.tune(tu.TuneConfig(**{**cfg.__dict__, "scenario": "other"}), cnt.TUNING, progress=False, tuner=tuner)
 
 
 def test_paired_improvement_ci():
@@ -100,12 +107,17 @@ def test_paired_improvement_ci():
 
 def test_bad_configuration_is_named():
     with pytest.raises(ValueError, match="unknown tunable parameter 'kq'"):
-        tu.canonical_names("kp,kq")
+        tf.canonical_names("kp,kq")
     with pytest.raises(ValueError, match="given twice"):
-        tu.canonical_names("krho,k_rho")
-    assert tu.canonical_names("kp, krho,U1") == ("kp", "k_rho", "U1")
+        tf.canonical_names("krho,k_rho")
+    assert tf.canonical_names("kp, krho,U1") == ("kp", "k_rho", "U1")
     with pytest.raises(ValueError, match="horizon_s"):
-        tu.problem(horizon_s=0.35)
+        cnt.problem(horizon_s=0.35)
+    with pytest.raises(ValueError, match="unknown tuning scenario 'nope'; available: circumnavigation"):
+        tuning_study("nope")
+    assert TUNING_STUDIES == {"circumnavigation": cnt.TUNING} and list(cnt.EVAL_VARIANTS)[0] == "held-out"
+    with pytest.raises(ValueError, match="unknown target filter"):
+        tu.Tuner(cnt.problem(horizon_s=1.0), ("kp",), 2, target_filter="nope")
     with pytest.raises(ValueError, match="unknown optax optimizer"):
         tu._optimizer(tu.TuneConfig(optimizer="nosuch"))
 
@@ -118,12 +130,12 @@ def test_tuned_file_applies_and_is_checked(tmp_path):
     cl = cn.scenario_params(3, 1, params, np.float64, n_slots=3)
     p = tmp_path / "t.json"
     p.write_text(json.dumps({"format": "circumnav-tuned/1", "values": {"kp": 2.5, "a": 0.2, "q_scale": 3.0}}))
-    t = tu.load_tuned(str(p))
-    p2, cl2 = tu.apply_tuned(t, params, cl)
+    t = tf.load_tuned(str(p))
+    p2, cl2 = tf.apply_tuned(t, params, cl)
     assert float(cl2.control.kp) == 2.5 and float(p2.filt.a) == 0.2
     np.testing.assert_array_equal(p2.filt.q, 3.0 * np.asarray(params.filt.q))
     assert float(cl2.control.kv) == float(cl.control.kv)  # untouched
-    p3, cl3 = tu.apply_tuned(t, params)  # a study without a closed loop: filter values only
+    p3, cl3 = tf.apply_tuned(t, params)  # a study without a closed loop: filter values only
     assert cl3 is None and float(p3.filt.a) == 0.2
     for bad, msg in (({"format": "x"}, "not a circumnav tuned-parameter file"),
                      ({"format": "circumnav-tuned/1", "values": {"zz": 1.0}}, "unknown tuned parameter"),
@@ -131,19 +143,21 @@ def test_tuned_file_applies_and_is_checked(tmp_path):
                      ({"format": "circumnav-tuned/1", "values": {"kp": -1.0}}, "not a valid value")):
         p.write_text(json.dumps(bad))
         with pytest.raises(ValueError, match=msg):
-            tu.load_tuned(str(p))
+            tf.load_tuned(str(p))
     with pytest.raises(FileNotFoundError, match="not found"):
-        tu.load_tuned(str(tmp_path / "missing.json"))
+        tf.load_tuned(str(tmp_path / "missing.json"))
+    # the tuning module re-exports the file's API
+    assert tu.load_tuned is tf.load_tuned and tu.apply_tuned is tf.apply_tuned and tu.TUNABLE is tf.TUNABLE
 
 
 def test_grad_cost_measures_both_interleaved(enable_x64):
     """circumnav bench --tuning-horizon: the tuner's gradient step and forward evaluation,
     timed alternately; the ratio is the one of the medians (structure only: no timing is
     asserted)."""
-    r = tu.grad_cost(horizon_s=1.0, trials=2, repeats=3, names=("kp", "kv"))
+    r = tu.grad_cost(cnt.TUNING, horizon_s=1.0, trials=2, repeats=3, names=("kp", "kv"))
     assert r["steps"] == 10 and r["trials"] == 2 and r["names"] == ["kp", "kv"]
     assert len(r["grad_step_seconds"]) == len(r["forward_seconds"]) == 3
     assert r["grad_cost_ratio"] == r["grad_step_seconds_median"] / r["forward_seconds_median"]
     assert all(t > 0 for t in r["grad_step_seconds"] + r["forward_seconds"])
     with pytest.raises(ValueError, match="repeats"):
-        tu.grad_cost(horizon_s=1.0, trials=2, repeats=0)
+        tu.grad_cost(cnt.TUNING, horizon_s=1.0, trials=2, repeats=0)

@@ -11,6 +11,7 @@ from circumnav_jax.numerics import adjoint
 from circumnav_jax.sim import closed_loop
 from circumnav_jax.numerics import smallmat as sm
 from circumnav_jax.experiment import tuning as tu
+from circumnav_jax.studies.circumnavigation import tuning as cnt
 
 
 def _f(x, one):
@@ -35,7 +36,7 @@ def test_barrier_is_the_identity_with_the_same_derivative():
 
 def _tuner_grad(names=("kp", "kv", "k_rho", "U1", "a", "q_scale")):
     """The tuner's gradient on a 1 s, 2-trial problem (traced afresh: monkeypatches apply)."""
-    prob = tu.problem(horizon_s=1.0)
+    prob = cnt.problem(horizon_s=1.0)
     tn = tu.Tuner(prob, names, 2, devices=jax.devices()[:1])
     return tn.loss_and_grad(tn.z0() + 0.03, tn.keys(jax.random.PRNGKey(5), 2))[1]
 

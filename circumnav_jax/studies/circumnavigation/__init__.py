@@ -44,4 +44,5 @@ from circumnav_jax.studies.circumnavigation.setup import (
 )
 from circumnav_jax.studies.circumnavigation.per_trial import trial
 
-__all__ = ["DKF", "HOLD_S", "N_SLOTS", "OCCLUDERS", "REFORM_TOL_DEG", "STEADY_S", "StudyConfig", "T_FAIL", "WAYPOINTS", "default_scenario", "main_summary", "run", "scenario_params", "trial"]
+__all__ = ["DKF", "HOLD_S", "N_SLOTS", "OCCLUDERS", "REFORM_TOL_DEG", "STEADY_S", "StudyConfig", "T_FAIL",
+           "WAYPOINTS", "default_scenario", "main_summary", "run", "scenario_params", "trial"]

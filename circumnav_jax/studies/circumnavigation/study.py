@@ -57,7 +57,7 @@ def _summary(res: dict, has_failure: bool) -> dict:
 def run(config: StudyConfig = StudyConfig(), out_dir: str | None = None, scenario: Scenario | None = None,
         params: Params | None = None, figures: bool = True, adjust=None) -> dict:
     """Run the study; ``adjust(params, cl) -> (params, cl)`` changes every run's arguments
-    (e.g. :func:`circumnav_jax.experiment.tuning.apply_tuned` with a tuned-parameter file)."""
+    (e.g. :func:`circumnav_jax.agent.tuned_file.apply_tuned` with a tuned-parameter file)."""
     t0 = time.perf_counter()
     adjust = adjust or (lambda p, c: (p, c))
     params = params or default_params()

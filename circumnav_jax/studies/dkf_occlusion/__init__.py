@@ -56,4 +56,6 @@ from circumnav_jax.studies.dkf_occlusion.setup import (
 )
 from circumnav_jax.studies.dkf_occlusion.per_trial import trial
 
-__all__ = ["ALL", "BOX", "DIAGNOSTICS", "EPSILON", "FACTORIES", "GROUPS", "LABELS", "METHODS", "SINCE_BINS", "SINCE_BIN_S", "StudyConfig", "TRUE_REL_VAR", "VARIANTS", "default_scenario", "dkf_params", "main_summary", "occlusion_centres", "run", "trial", "variant_params"]
+__all__ = ["ALL", "BOX", "DIAGNOSTICS", "EPSILON", "FACTORIES", "GROUPS", "LABELS", "METHODS", "SINCE_BINS",
+           "SINCE_BIN_S", "StudyConfig", "TRUE_REL_VAR", "VARIANTS", "default_scenario", "dkf_params",
+           "main_summary", "occlusion_centres", "run", "trial", "variant_params"]

@@ -16,7 +16,8 @@ from circumnav_jax.estimation.event_triggered_dkf import (
 from circumnav_jax.sim.open_loop import OpenLoopParams, default_open_loop_params
 from circumnav_jax.sim.scenario import Params, Scenario
 
-__all__ = ["METHODS", "DIAGNOSTICS", "StudyConfig", "default_scenario", "occlusion_centres", "dkf_params", "variant_params"]
+__all__ = ["METHODS", "DIAGNOSTICS", "StudyConfig", "default_scenario", "occlusion_centres", "dkf_params",
+           "variant_params"]
 
 
 METHODS = ("event_dkf", "always_fuse_dkf", "ci_dkf", "local_kf", "centralized_kf")

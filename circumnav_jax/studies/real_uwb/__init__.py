@@ -82,4 +82,7 @@ from circumnav_jax.studies.real_uwb.setup import (
 )
 from circumnav_jax.studies.real_uwb.study import main_summary, run, simulated_table_i
 
-__all__ = ["LABELS", "METHODS", "PairArrays", "RHO_MIN", "SIM_TABLE_I_FALLBACK", "StudyConfig", "VARIANTS", "Variant", "center_range", "dense_arrays", "event_params", "fixed_period_usable_updates", "main_summary", "planar_range", "prepare", "range_error_stats", "run", "run_events", "simulated_table_i", "takeoff_time", "trial"]
+__all__ = ["LABELS", "METHODS", "PairArrays", "RHO_MIN", "SIM_TABLE_I_FALLBACK", "StudyConfig", "VARIANTS",
+           "Variant", "center_range", "dense_arrays", "event_params", "fixed_period_usable_updates", "main_summary",
+           "planar_range", "prepare", "range_error_stats", "run", "run_events", "simulated_table_i", "takeoff_time",
+           "trial"]

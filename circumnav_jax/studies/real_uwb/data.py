@@ -11,7 +11,8 @@ import numpy as np
 from circumnav_jax.datasets import miluv
 from circumnav_jax.studies.real_uwb.setup import RHO_MIN
 
-__all__ = ["PairArrays", "prepare", "dense_arrays", "planar_range", "center_range", "range_error_stats", "fixed_period_usable_updates", "takeoff_time"]
+__all__ = ["PairArrays", "prepare", "dense_arrays", "planar_range", "center_range", "range_error_stats",
+           "fixed_period_usable_updates", "takeoff_time"]
 
 
 class PairArrays(NamedTuple):

@@ -34,4 +34,5 @@ from circumnav_jax.studies.relative_localization.setup import (
 )
 from circumnav_jax.studies.relative_localization.per_trial import trial
 
-__all__ = ["HYPOTHESES", "HYPOTHESIS_SHORT", "HYPOTHESIS_TEXT", "LABELS", "METHODS", "PAPER_RMSE", "SENSITIVITY", "StudyConfig", "main_summary", "method_filter_params", "run", "trial"]
+__all__ = ["HYPOTHESES", "HYPOTHESIS_SHORT", "HYPOTHESIS_TEXT", "LABELS", "METHODS", "PAPER_RMSE", "SENSITIVITY",
+           "StudyConfig", "main_summary", "method_filter_params", "run", "trial"]

@@ -1,0 +1,370 @@
+"""The ``circumnav`` subcommands (``cmd_*``: parsed arguments -> exit status); the parser is
+:mod:`circumnav_jax.cli.parser`, the entry point :func:`circumnav_jax.cli.main.main`.
+
+Each command sets JAX up first (:func:`circumnav_jax.experiment.jax_setup.configure`: float64
+unless ``--float32``, one host device per CPU core) and imports the library after.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+
+from circumnav_jax.experiment.jax_setup import configure
+
+STUDIES = ("relative-localization", "dkf-occlusion", "circumnavigation", "real-uwb")
+REPRODUCE_TRIALS = {"relative-localization": (1000, 100), "dkf-occlusion": (1000, 100), "circumnavigation": (200, 20),
+                    "real-uwb": (50, 10)}
+"""Trials per study in ``circumnav reproduce`` (full, --quick); for real-uwb the number of VIO-noise seeds."""
+SWEEP_STUDIES = ("relative-localization", "dkf-occlusion", "circumnavigation")
+"""The sweepable studies' names (the parser's choices; their adapters are
+``circumnav_jax.studies.registry.SWEEP_STUDIES``)."""
+
+
+def _print_json(obj) -> None:
+    json.dump(obj, sys.stdout, indent=2, default=float)
+    sys.stdout.write("\n")
+
+
+def _study(name: str, trials: int, seed: int, out: str | None, quick: bool = False,
+           chunk_size: int | None = None, float32: bool = False, quiet: bool = False,
+           target_filter: str | None = None, tuned: str | None = None) -> dict:
+    import numpy as np
+
+    from circumnav_jax.sim.scenario import default_params
+
+    params = base = default_params(np.float32 if float32 else np.float64)
+    adjust = None
+    if tuned is not None:  # a tuned-parameter file: filter values for every study, gains for the closed loop
+        from circumnav_jax.agent.tuned_file import apply_tuned, load_tuned
+
+        t = load_tuned(tuned)
+        params = apply_tuned(t, params)[0]
+        adjust = lambda p, cl: apply_tuned(t, p, cl)  # noqa: E731
+    if name == "relative-localization":
+        from circumnav_jax.studies import relative_localization as rl
+
+        hyp = min(200, trials) if not quick else min(50, trials)
+        cfg = rl.StudyConfig(trials=trials, seed=seed, hypothesis_trials=hyp,
+                             chunk_size=chunk_size or min(hyp, trials), progress=False if quiet else None)
+        return rl.main_summary(rl.run(cfg, out_dir=out, params=params))
+    if name == "dkf-occlusion":
+        from circumnav_jax.studies import dkf_occlusion as dk
+
+        cfg = dk.StudyConfig(trials=trials, seed=seed, chunk_size=chunk_size, progress=False if quiet else None,
+                             sensitivity_trials=20 if quick else 100)
+        return dk.main_summary(dk.run(cfg, out_dir=out, params=params))
+    if name == "circumnavigation":
+        from circumnav_jax.studies import circumnavigation as cn
+
+        cfg = cn.StudyConfig(trials=trials, seed=seed, chunk_size=chunk_size, dkf=target_filter or "ci_dkf",
+                             per_n_trials=4 if quick else 24, progress=False if quiet else None)
+        return cn.main_summary(cn.run(cfg, out_dir=out, params=base, adjust=adjust))  # adjust applies the file
+    if name == "real-uwb":
+        from circumnav_jax.studies import real_uwb as ru
+
+        cfg = ru.StudyConfig(seeds=trials, seed=seed, chunk_size=chunk_size or 50)  # trials = VIO-noise seeds
+        return ru.main_summary(ru.run(cfg, out_dir=out, params=params))
+    raise ValueError(f"unknown study {name!r}; available: {', '.join(STUDIES)}")
+
+
+def cmd_study(args) -> int:
+    configure(args.float32)
+    s = _study(args.name, args.trials, args.seed, args.out, chunk_size=args.chunk_size, float32=args.float32,
+               quiet=args.json, target_filter=args.target_filter, tuned=args.params)
+    if args.json:
+        _print_json(s)
+    else:
+        _print_human(args.name, s, args.out)
+    return 0
+
+
+def _print_human(name, s, out):
+    print(f"{name}: {s['trials']} trials in {s['seconds']:.1f} s")
+    if "rmse_steady" in s:
+        print(f"{'method':22s} {'RMSE':>8s} {'steady':>8s} {'radial':>8s} {'ANEES':>8s}")
+        for m in s["rmse"]:
+            print(f"{m:22s} {s['rmse'][m]:8.3f} {s['rmse_steady'][m]:8.3f} {s['radial_bias_steady'][m]:+8.3f} {s['anees'][m]:8.2f}")
+    if "rmse_occluded" in s:
+        for label, v in (("still target", s), ("walking target", s["walking"])):
+            print(f"{label}: {'method':26s} {'visible':>8s} {'occluded':>9s} {'ANEES':>9s}")
+            for m in v["rmse_visible"]:
+                print(f"{'':16s}{m:26s} {v['rmse_visible'][m]:8.3f} {v['rmse_occluded'][m]:9.3f} {v['anees'][m]:9.3g}")
+        d = s["visible_diff_event_minus_always"]
+        print(f"event - always-fuse DKF, visible: {d['mean']:+.4f} m [{d['ci'][0]:+.4f}, {d['ci'][1]:+.4f}]; "
+              f"indirect share {100 * s['indirect_share']:.1f} %; ANEES bounds [{s['anees_bounds'][0]:.2f}, {s['anees_bounds'][1]:.2f}]")
+    if "radius_rms" in s:
+        print(f"failure run: radius RMS {s['radius_rms']:.3f} m, spacing error {s['spacing_err_deg']:.1f} deg, "
+              f"re-formed in {s['reform_seconds']:.1f} s (median), target RMSE {s['target_rmse']:.3f} m, "
+              f"min separation {s['min_separation']:.2f} m, success {100 * s['success_rate']:.1f} %")
+        for n, v in s["per_n"].items():
+            print(f"  N = {n}: spacing error {v['spacing_err_deg']:.1f} deg, radius RMS {v['radius_rms']:.3f} m")
+    if "fixed_period_usable_updates" in s:  # real-uwb: per drone pair, RMSE whole run / steady
+        for pair, v in s["pairs"].items():
+            print(f"  {pair}: " + ", ".join(f"{m} {v['rmse'][m]:.2f}/{v['rmse_steady'][m]:.2f}" for m in v["rmse"]))
+    if out:
+        print(f"report: {os.path.join(out, 'report.md')}")
+
+
+def cmd_reproduce(args) -> int:
+    configure(args.float32)
+    t0 = time.perf_counter()
+    out = args.out
+    os.makedirs(out, exist_ok=True)
+    results = {}
+    for name in STUDIES:
+        sub = os.path.join(out, name)
+        trials = REPRODUCE_TRIALS[name][1 if args.quick else 0]
+        results[name] = _study(name, trials, args.seed, sub, quick=args.quick, float32=args.float32, quiet=args.json)
+        if not args.json:
+            _print_human(name, results[name], sub)
+    summary = {"studies": results, "quick": bool(args.quick), "seconds": time.perf_counter() - t0}
+    with open(os.path.join(out, "results.json"), "w") as f:
+        json.dump(summary, f, indent=2, default=float)
+    with open(os.path.join(out, "report.md"), "w") as f:
+        f.write("# circumnav-jax: paper reproduction\n\n")
+        for name in STUDIES:
+            f.write(f"- [{name}]({name}/report.md): {results[name]['trials']} trials, "
+                    f"{results[name]['seconds']:.1f} s\n")
+    if args.json:
+        _print_json(summary)
+    else:
+        print(f"all studies: {summary['seconds']:.1f} s; index: {os.path.join(out, 'report.md')}")
+    return 0
+
+
+def cmd_sweep(args) -> int:
+    configure(args.float32)
+    import numpy as np
+
+    from circumnav_jax.experiment import sweep
+    from circumnav_jax.sim.scenario import default_params
+    from circumnav_jax.studies.registry import sweep_study
+
+    study = sweep_study(args.study)
+    if args.list_params:
+        for n, doc in sweep.describe(study).items():
+            print(f"{n:20s} {doc}")
+        return 0
+    if not args.param or not args.out:
+        raise ValueError("a sweep needs --param (one or more) and --out")
+    grid = dict(sweep.parse_param(p, study) for p in args.param)
+    if len(grid) != len(args.param):
+        raise ValueError("each --param name may appear once")
+    spec = sweep.SweepSpec(args.study, grid, args.trials, args.seed, grid_rows=args.grid_rows,
+                           trial_chunk=args.trial_chunk)
+    params = default_params(np.float32 if args.float32 else np.float64)
+    scenario = sweep.default_scenario(study)
+    if args.steps is not None:
+        import dataclasses
+
+        if args.steps * scenario.dt <= scenario.burn_in_s:
+            raise ValueError(f"--steps {args.steps} is not longer than the {scenario.burn_in_s:g} s burn-in "
+                             f"({scenario.burn_in_s / scenario.dt:.0f} steps)")
+        scenario = dataclasses.replace(scenario, n_steps=args.steps)
+    scheduler, cluster = args.scheduler, None
+    if args.dask_local:
+        from distributed import Client, LocalCluster
+
+        cluster = LocalCluster(n_workers=args.dask_local, threads_per_worker=1, processes=True,
+                               dashboard_address=None)
+        scheduler = Client(cluster)
+    try:
+        r = sweep.run_sweep(spec, args.out, study=study, scenario=scenario, params=params,
+                            progress=False if args.json else None, scheduler=scheduler)
+    finally:
+        if cluster is not None:
+            scheduler.close()
+            cluster.close()
+    if args.json:
+        _print_json(r)
+    else:
+        print(f"sweep {args.study}: {r['blocks_done']}/{r['blocks']} blocks ({r['blocks_skipped']} already done) "
+              f"in {r['seconds']:.1f} s -> {r['store']}")
+    return 0
+
+
+def cmd_bench(args) -> int:
+    configure(args.float32)
+    import numpy as np
+
+    from circumnav_jax.bench import filters as bench, closed_loop as bcl
+
+    dtype = np.float32 if args.float32 else np.float64
+    t0 = time.perf_counter()
+    r = bench.run(trials=args.trials, steps=args.steps, repeats=args.repeats, dtype=dtype)
+    if args.closed_loop_trials > 0:
+        say = (lambda m: None) if args.json else print
+        say("closed loop (N = 3, 6) against the NumPy batched and filterpy loops ...")
+        cl = bcl.run_closed_loop_bench(trials=args.closed_loop_trials, steps=args.closed_loop_steps,
+                                       repeats=args.repeats, dtype=dtype)
+        r["closed_loop"] = cl
+        r["compile_seconds"] = cl["3"]["compile_seconds"]
+        r["closed_loop_precision"] = bcl.float32_vs_float64(args.closed_loop_trials, args.closed_loop_steps,
+                                                            args.repeats)
+        sizes = [int(float(v)) for v in args.scaling.split(",")] if args.scaling != "none" else []
+        if sizes:
+            r["scaling"] = bcl.scaling(sizes, steps=args.closed_loop_steps,
+                                       progress=lambda row: say(f"  {row['trials']} trials: "
+                                                                f"{row['trial_steps_per_s'] / 1e3:.0f} k trial-steps/s, "
+                                                                f"peak {row['peak_rss_gib']:.2f} GiB"))
+            big = [row for row in r["scaling"] if row["trials"] >= 100000]
+            if big:
+                r["peak_memory_gib_1e5_trials"] = big[0]["peak_rss_gib"]
+    if args.tuning_horizon > 0:
+        from circumnav_jax.experiment import tuning
+        from circumnav_jax.studies.registry import tuning_study
+
+        r["tuning"] = tuning.grad_cost(tuning_study("circumnavigation"), args.tuning_horizon, args.tuning_trials,
+                                       args.tuning_repeats, dtype=dtype)
+    r["seconds_total"] = time.perf_counter() - t0
+    if args.json:
+        _print_json(r)
+    else:
+        print(f"modified KF ({r['dtype']}, {r['trials']} trials x {r['steps']} steps, {len(r['devices'])} devices): "
+              f"{r['modified_kf_steps_per_s'] / 1e6:.2f} M filter-steps/s (median of {r['repeats']})")
+        print(f"numpy batched oracle: {r['numpy_oracle_steps_per_s'] / 1e6:.3f} M filter-steps/s")
+        for n, c in r.get("closed_loop", {}).items():
+            print(f"closed loop N = {n}: {c['trial_steps_per_s'] / 1e3:.0f} k trial-steps/s, "
+                  f"{c['ratio_vs_numpy']:.1f}x NumPy batched, {c['ratio_vs_filterpy']:.0f}x filterpy loop, "
+                  f"compile {c['compile_seconds']:.1f} s")
+        if "tuning" in r:
+            c = r["tuning"]
+            print(f"tuning gradient step ({c['trials']} trials x {c['steps']} steps): {c['grad_step_seconds_median']:.3f} s"
+                  f" = {c['grad_cost_ratio']:.2f}x a forward evaluation ({c['forward_seconds_median']:.3f} s; "
+                  f"medians of {c['repeats']}, interleaved)")
+    return 0
+
+
+def cmd_export(args) -> int:
+    configure(False)
+    from circumnav_jax.agent.export import export_agent
+    from circumnav_jax.sim.closed_loop import default_closed_loop_params
+    from circumnav_jax.sim.scenario import default_params
+
+    tuned = None
+    if args.params:
+        from circumnav_jax.agent.tuned_file import load_tuned
+        tuned = load_tuned(args.params)
+    m = export_agent(args.out, args.agents, default_params(), default_closed_loop_params(args.agents), tuned=tuned,
+                     tuned_path=args.params, rel_filter=args.rel_filter, target_filter=args.target_filter)
+    if args.json:
+        _print_json({"out": args.out, "n_agents": m["n_agents"], "param_hash": m["param_hash"],
+                     "functions": {k: v["sha256"] for k, v in m["functions"].items()},
+                     "rel_filter": m["rel_filter"], "target_filter": m["target_filter"]})
+    else:
+        print(f"exported {', '.join(m['functions'])} for {m['n_agents']} agents ({m['rel_filter']}, {m['target_filter']}; "
+              f"params {m['param_hash'][:12]}) -> {args.out}/manifest.json")
+    return 0
+
+
+def cmd_sitl(args) -> int:
+    configure(False)
+    from circumnav_jax.sitl.orchestration import run_sitl
+
+    fail = None if args.no_failure else args.fail_slot
+    r = run_sitl(args.agents, args.duration, fail_slot=fail, fail_at_s=args.fail_at, seed=args.seed,
+                 out_dir=args.out, tuned_path=args.params, progress=not args.json and sys.stderr.isatty())
+    if args.json:
+        _print_json({k: r[k] for k in ("radius_rms", "spacing_err_deg", "spacing_tail_max_deg", "reform_seconds",
+                                       "min_sep", "step_latency_p99_ms", "jitter_p99_ms", "overruns",
+                                       "failsafe_events", "handshake", "bounds", "seconds", "out_dir")})
+    else:
+        print(f"SITL {args.agents} agents, {args.duration:g} s: radius RMS {r['radius_rms']:.3f} m, spacing "
+              f"{r['spacing_err_deg']:.2f} deg (last 10 s max {r['spacing_tail_max_deg']:.2f}), re-formed in "
+              f"{r['reform_seconds']} s; step latency p99 {r['step_latency_p99_ms']:.3f} ms, jitter p99 "
+              f"{r['jitter_p99_ms']:.3f} ms; {len(r['failsafe_events'])} failsafe events -> {args.out}/report.md")
+    return 0
+
+
+def cmd_bench_onboard(args) -> int:
+    configure(False)
+    import tempfile
+
+    from circumnav_onboard.bench import run_bench
+
+    from circumnav_jax.agent.export import export_agent
+    from circumnav_jax.sim.closed_loop import default_closed_loop_params
+    from circumnav_jax.sim.scenario import default_params
+
+    tuned = None
+    if args.params:
+        from circumnav_jax.agent.tuned_file import load_tuned
+        tuned = load_tuned(args.params)
+    with tempfile.TemporaryDirectory() as d:
+        export_agent(d, args.agents, default_params(), default_closed_loop_params(args.agents), tuned=tuned,
+                     tuned_path=args.params)
+        r = run_bench(d, args.seconds, realtime_priority=None if args.no_realtime else 10)
+    if args.json:
+        _print_json(r)
+    else:
+        print(f"{r['n_agents']} agents, {r['ticks']} ticks at 10 Hz ({r['scheduler']}, {r['cpu_count']} cores): "
+              f"step latency p99 {r['step_latency_p99_ms']:.3f} ms (worst agent; p50 "
+              f"{max(a['p50'] for a in r['step_latency_ms'].values()):.3f}), wake-up jitter p99 "
+              f"{r['jitter_p99_ms']:.3f} ms, {r['overruns']} overruns")
+    return 0
+
+
+def cmd_replay(args) -> int:
+    configure(False)
+    from circumnav_onboard.replay import compare_variant, replay
+
+    r = replay(args.log, args.artifacts)
+    out = {k: v for k, v in r.items() if k != "header"}
+    if args.variant:
+        out["variant"] = compare_variant(args.log, args.variant, args.artifacts)
+    if args.json:
+        _print_json(out)
+    else:
+        print(f"{args.log}: {sum(r['calls'].values())} calls replayed "
+              f"({', '.join(f'{k} {v}' for k, v in r['calls'].items())}): "
+              + ("outputs identical bit for bit" if r["identical"] else f"{r['mismatches']} MISMATCHES"))
+        if args.variant:
+            v = out["variant"]
+            print(f"variant {v['variant_filters']} vs flown {v['flown_filters']} over {v['steps']} steps: "
+                  f"command RMS difference {v['u_rms_diff']:.4f} m/s^2, target estimate "
+                  f"{v['target_estimate_rms_diff_m']:.4f} m")
+    return 0 if r["identical"] else 1
+
+
+def cmd_tune(args) -> int:
+    if args.list_params:
+        from circumnav_jax.agent.tuned_file import ALIASES, TUNABLE
+
+        for n, t in TUNABLE.items():
+            al = [a for a, b in ALIASES.items() if b == n]
+            print(f"{n:18s} {t.kind:8s} {t.doc}" + (f" (alias {', '.join(al)})" if al else ""))
+        return 0
+    configure(args.float32)
+    from circumnav_jax.experiment.tuning import TuneConfig, Weights, canonical_names, tune
+    from circumnav_jax.studies.registry import tuning_study
+
+    try:
+        w = Weights(*[float(x) for x in args.weights.split(",")])
+    except (TypeError, ValueError):
+        raise ValueError(f"--weights must be four numbers radius,spacing,target,effort, got {args.weights!r}") from None
+    cfg = TuneConfig(names=canonical_names(args.params), scenario=args.scenario, n_agents=args.agents,
+                     horizon_s=args.horizon, steps=args.steps, trials=args.trials, seed=args.seed,
+                     optimizer=args.optimizer, learning_rate=args.lr, clip_norm=args.clip, weights=w,
+                     sharpness=args.sharpness, validation_trials=args.validation_trials, eval_every=args.eval_every,
+                     patience=args.patience, test_trials=args.test_trials,
+                     dtype="float32" if args.float32 else "float64", target_filter=args.target_filter)
+    quiet = args.json or not sys.stderr.isatty()
+    r = tune(cfg, tuning_study(cfg.scenario), out=args.out, progress=False if quiet else None)
+    if args.json:
+        _print_json({k: r[k] for k in ("heldout_improvement", "heldout_improvement_ci", "seconds", "grad_cost_ratio",
+                                       "grad_step_seconds_median", "forward_seconds_median", "compile_seconds", "values",
+                                       "default_values", "best_step", "steps_run", "stopped_early")}
+                    | {"evaluation": {k: {m: v[m] for m in ("improvement", "ci", "default", "tuned")}
+                                      for k, v in r["evaluation"].items()}, "out": args.out})
+    else:
+        print(f"tuned {', '.join(f'{k}={v:.4g}' for k, v in r['values'].items())} "
+              f"(defaults {', '.join(f'{k}={v:.4g}' for k, v in r['default_values'].items())})")
+        for k, v in r["evaluation"].items():
+            print(f"  {k:12s} objective {v['default']:.4f} -> {v['tuned']:.4f}: improvement "
+                  f"{100 * v['improvement']:+.1f} % [{100 * v['ci'][0]:+.1f}, {100 * v['ci'][1]:+.1f}]")
+        print(f"{r['steps_run']} steps in {r['seconds']:.1f} s; gradient step {r['grad_step_seconds_median']:.2f} s = "
+              f"{r['grad_cost_ratio']:.2f} x a forward evaluation; written {args.out}")
+    return 0

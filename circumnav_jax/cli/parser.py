@@ -1,0 +1,178 @@
+"""The ``circumnav`` command.
+
+  circumnav study relative-localization --trials M --seed S --out DIR [--json]
+  circumnav study dkf-occlusion --trials M --seed S --out DIR [--json]
+  circumnav study circumnavigation --trials M --seed S --out DIR [--json]
+  circumnav sweep relative-localization --param a=0.01:0.5:20 --param vio_sigma=0.005,0.01 --trials M --out STORE [--json]
+  circumnav sweep dkf-occlusion --param epsilon=0.1,0.5,0.9 --param occlusion_fraction=0.1:0.3:5 --trials M --out STORE
+  circumnav sweep circumnavigation --param kp=0.5,1.5 --param kv=0.5,1.5 --trials M --out STORE [--steps T]
+  circumnav reproduce [--quick] [--out DIR] [--json]
+  circumnav bench [--json] [--trials N] [--steps T] [--closed-loop-trials M] [--scaling 100,1000,...|none]
+
+Entry-point set-up (never done on import of the library): float64 is enabled unless
+``--float32``; on CPU each core is exposed as a JAX host device so Monte-Carlo chunks are
+split over all cores (override with CIRCUMNAV_CPU_DEVICES=n, or set XLA_FLAGS yourself).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+from circumnav_jax.cli.commands import (
+    STUDIES,
+    SWEEP_STUDIES,
+    cmd_bench,
+    cmd_bench_onboard,
+    cmd_export,
+    cmd_replay,
+    cmd_reproduce,
+    cmd_sitl,
+    cmd_study,
+    cmd_sweep,
+    cmd_tune,
+)
+
+__all__ = ["build_parser"]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="circumnav", description=__doc__.split("\n\n")[0])
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("study", help="run one study")
+    s.add_argument("name", choices=STUDIES)
+    s.add_argument("--trials", type=_positive_int, default=1000)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--out", default=None, help="directory for report.md, results.json and figures")
+    s.add_argument("--chunk-size", type=_positive_int, default=None)
+    s.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    s.add_argument("--float32", action="store_true", help="run in float32 (default float64)")
+    s.add_argument("--target-filter", choices=("ci_dkf", "event_dkf"), default=None,
+                   help="circumnavigation: the agents' target filter (default ci_dkf; event_dkf is the paper's literal update)")
+    s.add_argument("--params", default=None, metavar="TUNED_JSON",
+                   help="run with the values of a tuned-parameter file from `circumnav tune`")
+    s.set_defaults(func=cmd_study)
+
+    r = sub.add_parser("reproduce", help="run every study and write the reproduction report")
+    r.add_argument("--quick", action="store_true", help="small trial counts (about a minute)")
+    r.add_argument("--out", default="results")
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--json", action="store_true")
+    r.add_argument("--float32", action="store_true")
+    r.set_defaults(func=cmd_reproduce)
+
+    w = sub.add_parser("sweep", help="a parameter grid x M trials into a resumable xarray/Zarr store")
+    w.add_argument("study", choices=SWEEP_STUDIES)
+    w.add_argument("--param", action="append", default=None,
+                   help="name=lo:hi:n or name=v1,v2,... (repeatable; --list-params shows the study's names)")
+    w.add_argument("--list-params", action="store_true", help="print the study's sweepable parameters and exit")
+    w.add_argument("--steps", type=_positive_int, default=None,
+                   help="scenario length in steps of 0.1 s (default: the study's, 900 / 1200 / 1200)")
+    w.add_argument("--trials", type=_positive_int, default=200)
+    w.add_argument("--seed", type=int, default=0)
+    w.add_argument("--out", default=None, help="the Zarr store (re-running resumes it)")
+    w.add_argument("--grid-rows", type=_positive_int, default=1, help="rows of the first parameter per block")
+    w.add_argument("--trial-chunk", type=_positive_int, default=100)
+    w.add_argument("--scheduler", default=None, help="a Dask scheduler address tcp://HOST:PORT: blocks become tasks")
+    w.add_argument("--dask-local", type=_positive_int, default=None, metavar="N",
+                   help="start a local Dask cluster of N worker processes")
+    w.add_argument("--json", action="store_true")
+    w.add_argument("--float32", action="store_true")
+    w.set_defaults(func=cmd_sweep)
+
+    t = sub.add_parser("tune", help="gradient-based gain tuning through the closed loop (optax)")
+    t.add_argument("--scenario", default="circumnavigation", help="the tuning scenario (circumnavigation)")
+    t.add_argument("--params", default="kp,kv,k_rho,g,U1,U2,a",
+                   help="comma-separated names to tune (the rest frozen); --list-params shows them")
+    t.add_argument("--list-params", action="store_true", help="print the tunable parameters and exit")
+    t.add_argument("--steps", type=_positive_int, default=200, help="optimiser steps")
+    t.add_argument("--trials", type=_positive_int, default=64, help="trials per step (fresh seeds each step)")
+    t.add_argument("--horizon", type=float, default=60.0, help="simulated seconds per trial (dt 0.1 s)")
+    t.add_argument("--agents", type=_positive_int, default=3, help="swarm size N (G is tuned for this N)")
+    t.add_argument("--optimizer", default="adam", help="an optax optimizer by name (adam, adamw, sgd, lion, ...)")
+    t.add_argument("--lr", type=float, default=0.05, help="learning rate (in the unconstrained coordinates)")
+    t.add_argument("--clip", type=float, default=1.0, help="gradient clipping by global norm (0: none)")
+    t.add_argument("--weights", default="1,1,1,0.01",
+                   help="objective weights radius,spacing,target,effort (m^2, arc m^2, m^2, (m/s^2)^2)")
+    t.add_argument("--sharpness", type=float, default=20.0, help="the smooth saturation surrogate's p")
+    t.add_argument("--validation-trials", type=_positive_int, default=128)
+    t.add_argument("--test-trials", type=_positive_int, default=256)
+    t.add_argument("--eval-every", type=_positive_int, default=20)
+    t.add_argument("--patience", type=_positive_int, default=4, help="validations without improvement before stopping")
+    t.add_argument("--target-filter", choices=("ci_dkf", "event_dkf"), default="ci_dkf",
+                   help="the agents' target filter (event_dkf, the paper's, is the one with epsilon)")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--out", default="tuned.json", help="the tuned-parameter file (a checkpoint beside it resumes)")
+    t.add_argument("--json", action="store_true")
+    t.add_argument("--float32", action="store_true")
+    t.set_defaults(func=cmd_tune)
+
+    b = sub.add_parser("bench", help="filter and closed-loop throughput vs NumPy and filterpy baselines")
+    b.add_argument("--trials", type=_positive_int, default=8192)
+    b.add_argument("--steps", type=_positive_int, default=900)
+    b.add_argument("--repeats", type=_positive_int, default=5)
+    b.add_argument("--json", action="store_true")
+    b.add_argument("--float32", action="store_true")
+    b.add_argument("--closed-loop-trials", type=int, default=4096,
+                   help="trials of the closed-loop section (0 skips it)")
+    b.add_argument("--closed-loop-steps", type=_positive_int, default=600)
+    b.add_argument("--scaling", default="100,1000,10000,100000",
+                   help="trial counts of the closed-loop scaling runs (comma-separated, or 'none')")
+    b.add_argument("--tuning-horizon", type=_nonnegative_seconds, default=0.0,
+                   help="seconds of the tuner's gradient-vs-forward section (60: the tuning issue's size; 0 skips it)")
+    b.add_argument("--tuning-trials", type=_positive_int, default=64)
+    b.add_argument("--tuning-repeats", type=_positive_int, default=12,
+                   help="gradient steps and forward evaluations, interleaved (medians)")
+    b.set_defaults(func=cmd_bench)
+
+    e = sub.add_parser("export", help="serialise one agent's step functions (jax.export) for the onboard runtime")
+    e.add_argument("--params", default=None, help="a tuned-parameter file (circumnav tune)")
+    e.add_argument("--agents", type=_positive_int, default=3)
+    e.add_argument("--out", default="artifacts")
+    e.add_argument("--rel-filter", default="modified_kf", choices=["modified_kf", "classical_kf", "bias_compensated_kf"])
+    e.add_argument("--target-filter", default="ci_dkf", choices=["ci_dkf", "event_dkf", "always_fuse_dkf", "local_kf"])
+    e.add_argument("--json", action="store_true")
+    e.set_defaults(func=cmd_export)
+
+    si = sub.add_parser("sitl", help="software-in-the-loop: onboard runtimes flying PX4-like test vehicles")
+    si.add_argument("--agents", type=_positive_int, default=3)
+    si.add_argument("--duration", type=float, default=60.0, help="seconds of formation flight (real time)")
+    si.add_argument("--fail-slot", type=int, default=2, help="the agent that fails (default 2)")
+    si.add_argument("--fail-at", type=float, default=None, help="seconds after the start (default: half the run)")
+    si.add_argument("--no-failure", action="store_true")
+    si.add_argument("--params", default=None, help="a tuned-parameter file to export and fly")
+    si.add_argument("--seed", type=int, default=0)
+    si.add_argument("--out", default="sitl_out")
+    si.add_argument("--json", action="store_true")
+    si.set_defaults(func=cmd_sitl)
+
+    bo = sub.add_parser("bench-onboard", help="per-agent step latency and loop jitter of the onboard runtime (10 Hz)")
+    bo.add_argument("--agents", type=_positive_int, default=3)
+    bo.add_argument("--seconds", type=float, default=30.0)
+    bo.add_argument("--params", default=None, help="a tuned-parameter file")
+    bo.add_argument("--no-realtime", action="store_true", help="the default scheduler instead of SCHED_FIFO")
+    bo.add_argument("--json", action="store_true")
+    bo.set_defaults(func=cmd_bench_onboard)
+
+    rp = sub.add_parser("replay", help="re-run the exported step functions on a flight log and check the outputs")
+    rp.add_argument("log")
+    rp.add_argument("--artifacts", default=None, help="artifacts directory (default: the one the log names)")
+    rp.add_argument("--variant", default=None, help="other artifacts (e.g. another filter) to run on the same inputs")
+    rp.add_argument("--json", action="store_true")
+    rp.set_defaults(func=cmd_replay)
+    return p
+
+
+def _positive_int(v: str) -> int:
+    i = int(v)
+    if i < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {v}")
+    return i
+
+
+def _nonnegative_seconds(v: str) -> float:
+    x = float(v)
+    if not (x >= 0 and math.isfinite(x)):
+        raise argparse.ArgumentTypeError(f"must be a finite number of seconds >= 0, got {v}")
+    return x

@@ -1,0 +1,122 @@
+"""The relative filters' equations on scalar leaves (nested lists of arrays of one broadcast shape):
+
+* :func:`predict` -- eq:predictKFM, xbar = A xhat + B u, P^- = A P^+ A' + Q;
+* :func:`joseph_update` -- eq:correctKFM in Joseph form, symmetrised;
+* :func:`_errors_in_variables_correction` -- the bias-compensation step of the
+  bias-compensated KF (:func:`~circumnav_jax.estimation.relative_kf.bias_compensated_kf`).
+
+Elementwise arithmetic only (:mod:`~circumnav_jax.numerics.smallmat`), so one function serves
+one pair, a batch of trials and an agent's neighbours; the filters of
+:mod:`~circumnav_jax.estimation.relative_kf` are built from them.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from circumnav_jax.numerics import adjoint, smallmat
+
+__all__ = ["predict", "joseph_update"]
+
+
+def predict(x, P, u, q, dt):
+    """eq:predictKFM on nested lists: xbar = A xhat + B u, P^- = A P^+ A' + Q.
+
+    A = [[I, dt I], [0, I]], B = [0; dt I] (eq:dynamic_uav, eq:relative_dynamic_uav). Every
+    entry below is a scalar leaf of one common (broadcast) shape S: () for one pair, (B,)
+    for a batch, (M,) + A for an agent's neighbours; elementwise arithmetic only.
+
+    Args:
+      x: 4 leaves, the posterior xhat_ij,k-1 = [p_x, p_y, v_x, v_y] (m, m, m/s, m/s).
+      P: 4 x 4 nested list of leaves, the posterior P^+_ij,k-1.
+      u: 2 leaves (x, y), the relative control u_ij,k-1 (m/s^2), already finite.
+      q: 4 leaves (or scalars), the diagonal of Q_ij (m^2, m^2, m^2/s^2, m^2/s^2).
+      dt: filter period (s), a Python float (static).
+    Returns:
+      (xbar, P^-): a list of 4 leaves (m, m, m/s, m/s) and a 4 x 4 nested list, exactly
+      symmetric (upper triangle mirrored).
+    """
+    xb = [x[0] + dt * x[2], x[1] + dt * x[3], x[2] + dt * u[0], x[3] + dt * u[1]]
+    A = [[1.0, smallmat.ZERO, dt, smallmat.ZERO],
+         [smallmat.ZERO, 1.0, smallmat.ZERO, dt],
+         [smallmat.ZERO, smallmat.ZERO, 1.0, smallmat.ZERO],
+         [smallmat.ZERO, smallmat.ZERO, smallmat.ZERO, 1.0]]
+    Pm = smallmat.symmetrize_upper(smallmat.mm(smallmat.mm(A, P), smallmat.T(A)))
+    Pm = [[Pm[i][j] + q[i] if i == j else Pm[i][j] for j in range(4)] for i in range(4)]
+    return xb, Pm
+
+
+def joseph_update(xb, Pm, z, H, R, cotangent_one=None):
+    """eq:correctKFM in Joseph form, symmetrised (upper triangle computed, mirrored).
+
+    K = P^- H' (H P^- H' + R)^-1, xhat = xbar + K (z - H xbar),
+    P^+ = (I - K H) P^- (I - K H)' + K R K'.
+    Returns (xhat, P^+, innovation, S, S^-1) as nested lists. ``cotangent_one``: a runtime
+    1 for :func:`adjoint.barrier` at S^-1, K and M (reverse mode only; the values do not change).
+
+    The measurement dimension is fixed at 3 (z = [y, xi_x, xi_y], eq:relative_measurement_uav);
+    every entry is a scalar leaf of one common (broadcast) shape S, or the structural zero
+    ``smallmat.ZERO`` (skipped in the products).
+
+    Args:
+      xb: 4 leaves, the prior xbar_ij,k (m, m, m/s, m/s).
+      Pm: 4 x 4 nested list, the prior P^-_ij,k (symmetric).
+      z: 3 leaves, the measurement z_ij,k = [y (m^2), xi_x (m), xi_y (m)].
+      H: 3 x 4 nested list, the measurement matrix H_ij,k = [[delta', 0], [0, dt I]] (m, s).
+      R: 3 x 3 nested list, the measurement covariance Sigma_ij,k (symmetric; m^4, m^2).
+      cotangent_one: None, or a () runtime 1 (:func:`adjoint.runtime_one`).
+    Returns:
+      (xhat: 4 leaves, P^+: 4 x 4 nested, innovation: 3 leaves, S: 3 x 3 nested, S^-1: 3 x 3 nested).
+    """
+    PHt = smallmat.mm(Pm, smallmat.T(H))
+    S = smallmat.add(smallmat.mm(H, PHt), R)
+    Si = adjoint.barrier(smallmat.inv3_sym(S), cotangent_one)
+    K = adjoint.barrier(smallmat.mm(PHt, Si), cotangent_one)
+    innov = [z[m] - smallmat.mm(H, smallmat.vec(xb))[m][0] for m in range(3)]
+    xs = [xb[i] + smallmat.mm(K, smallmat.vec(innov))[i][0] for i in range(4)]
+    # (I - K H) P^- (I - K H)' + K R K' = M - (M H') K' + K R K' with M = (I - K H) P^- = P^- - K (P^- H')',
+    # the same Joseph form factored to reuse P^- H' (exact for any gain K, not only the optimal one)
+    M = adjoint.barrier(smallmat.sub(Pm, smallmat.mm(K, smallmat.T(PHt))), cotangent_one)
+    MHt = smallmat.mm(M, smallmat.T(H))
+    KR = smallmat.mm(K, R)
+    Ps = [[None] * 4 for _ in range(4)]
+    for i in range(4):
+        for j in range(i, 4):
+            v = M[i][j] - smallmat.mm([MHt[i]], smallmat.vec(K[j]))[0][0] + smallmat.mm([KR[i]], smallmat.vec(K[j]))[0][0]
+            Ps[i][j] = Ps[j][i] = v
+    return xs, Ps, innov, S, Si
+
+
+def _errors_in_variables_correction(xs, Ps, delta, sig_d, r0):
+    """Bias-compensation step of :func:`bias_compensated_kf` (see its docstring).
+
+    P_bc = P_s + C W C',  W = (r0 I - Sigma P_pp)^-1 Sigma,  C = P_s[:, :2],
+    x_bc = x_s + P_bc[:, :2] Sigma (p_s - delta) / r0,
+    with Sigma damped by gamma = min(1, r0 / (2 lambda_max(Sigma P_pp))) so that
+    r0 I - Sigma P_pp stays well conditioned (gamma = 1 in all the paper's set-ups).
+    """
+    Ppp = [[Ps[0][0], Ps[0][1]], [Ps[1][0], Ps[1][1]]]
+    # lambda_max of Sigma P_pp (real, >= 0: a product of two PSD matrices)
+    SP = [[sig_d[0] * Ppp[0][0], sig_d[0] * Ppp[0][1]], [sig_d[1] * Ppp[1][0], sig_d[1] * Ppp[1][1]]]
+    tr = SP[0][0] + SP[1][1]
+    det = SP[0][0] * SP[1][1] - SP[0][1] * SP[1][0]
+    # double-where so neither sqrt'(0) (isotropic Sigma P_pp, Sigma = 0) nor r0 / 0 reaches a gradient
+    disc = tr * tr - 4.0 * det
+    pos = disc > 0
+    lam = 0.5 * (tr + jnp.where(pos, jnp.sqrt(jnp.where(pos, disc, 1.0)), 0.0))
+    damp = 2.0 * lam > r0
+    gamma = jnp.where(damp, r0 / (2.0 * jnp.where(damp, lam, 1.0)), 1.0)
+    s = [gamma * sig_d[0], gamma * sig_d[1]]
+    Aw = [[r0 - s[0] * Ppp[0][0], -s[0] * Ppp[0][1]], [-s[1] * Ppp[1][0], r0 - s[1] * Ppp[1][1]]]
+    Ai = smallmat.inv2(Aw)
+    W = [[Ai[0][0] * s[0], Ai[0][1] * s[1]], [Ai[1][0] * s[0], Ai[1][1] * s[1]]]
+    W = [[W[0][0], 0.5 * (W[0][1] + W[1][0])], [0.5 * (W[0][1] + W[1][0]), W[1][1]]]
+    C = [[Ps[i][0], Ps[i][1]] for i in range(4)]
+    CW = smallmat.mm(C, W)
+    Pbc = [[None] * 4 for _ in range(4)]
+    for i in range(4):
+        for j in range(i, 4):
+            Pbc[i][j] = Pbc[j][i] = Ps[i][j] + CW[i][0] * C[j][0] + CW[i][1] * C[j][1]
+    g = [s[0] * (xs[0] - delta[0]) / r0, s[1] * (xs[1] - delta[1]) / r0]
+    xbc = [xs[i] + Pbc[i][0] * g[0] + Pbc[i][1] * g[1] for i in range(4)]
+    return xbc, Pbc
