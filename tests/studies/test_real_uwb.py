@@ -191,7 +191,7 @@ def test_study_outputs(study):
     # the real ranges' statistics (PROVENANCE.md: robust sigma 0.09-0.13 m, 2.5-5 % above 0.5 m)
     r = s["range_error"]["all"]
     assert r["n"] == 123 and 0.05 < r["robust_sigma"] < 0.15 and r["skewness"] > 0
-    assert s["simulation_table_i"]["source"].startswith("README.md")
+    assert s["simulation_table_i"]["source"].startswith("results.md")
 
 
 def test_study_bounds(study):

@@ -16,15 +16,15 @@ RHO_MIN = 0.1
 """Smallest planar range (m) kept when d^2 - h^2 is tiny or negative (noise at close range)."""
 
 SIM_TABLE_I_FALLBACK = {
-    # circumnav study relative-localization --trials 1000 --seed 0 (README.md table, float64)
+    # circumnav study relative-localization --trials 1000 --seed 0 (the docs/results.md table, float64)
     "rls": {"rmse": 0.83, "rmse_steady": 0.21},
     "kf": {"rmse": 0.97, "rmse_steady": 0.45},
     "modified_kf": {"rmse": 0.98, "rmse_steady": 0.36},
     "bias_compensated_kf": {"rmse": 0.89, "rmse_steady": 0.31},
 }
-"""The simulation study's Table I (used when README.md is not next to the package)."""
+"""The simulation study's Table I (used when docs/results.md is not next to the package)."""
 
-_README_LABELS = {"RLS": "rls", "KF": "kf", "modified KF": "modified_kf",
+_TABLE_LABELS = {"RLS": "rls", "KF": "kf", "modified KF": "modified_kf",
                   "bias-compensated KF (ours)": "bias_compensated_kf"}
 
 LEVER_IGNORE, LEVER_ESTIMATE, LEVER_TRUE = 0, 1, 2

@@ -23,7 +23,7 @@ from circumnav_jax.studies.real_uwb.data import (
 )
 from circumnav_jax.studies.real_uwb.per_trial import trial
 from circumnav_jax.studies.real_uwb.setup import (
-    _README_LABELS,
+    _TABLE_LABELS,
     LEVER_ESTIMATE,
     RHO_MIN,
     SIM_TABLE_I_FALLBACK,
@@ -37,18 +37,19 @@ __all__ = ["simulated_table_i", "run", "main_summary"]
 
 
 def simulated_table_i(readme: str | None = None) -> dict:
-    """The relative-localization study's Table I (seed 0, 1000 trials), read from the README
-    table if present, else :data:`SIM_TABLE_I_FALLBACK`. Nothing is run."""
-    path = readme or str(miluv.repository_root() / "README.md")
-    table, source = {}, "SIM_TABLE_I_FALLBACK (README.md table, seed 0, 1000 trials)"
+    """The relative-localization study's Table I (seed 0, 1000 trials), read from the table of
+    ``docs/results.md`` (or the Markdown file ``readme``) if present, else
+    :data:`SIM_TABLE_I_FALLBACK`. Nothing is run."""
+    path = readme or str(miluv.repository_root() / "docs" / "results.md")
+    table, source = {}, "SIM_TABLE_I_FALLBACK (docs/results.md table, seed 0, 1000 trials)"
     try:
         with open(path) as f:
             text = f.read()
         for line in text.splitlines():
             cells = [c.strip() for c in line.strip().strip("|").split("|")]
-            if len(cells) >= 4 and cells[0] in _README_LABELS and re.fullmatch(r"[\d.]+", cells[2] or "x") \
+            if len(cells) >= 4 and cells[0] in _TABLE_LABELS and re.fullmatch(r"[\d.]+", cells[2] or "x") \
                     and re.fullmatch(r"[\d.]+", cells[3] or "x"):
-                table.setdefault(_README_LABELS[cells[0]], {"rmse": float(cells[2]), "rmse_steady": float(cells[3])})
+                table.setdefault(_TABLE_LABELS[cells[0]], {"rmse": float(cells[2]), "rmse_steady": float(cells[3])})
         if set(table) == set(METHODS):
             source = f"{os.path.basename(path)} table (relative-localization, seed 0, 1000 trials)"
         else:
