@@ -8,12 +8,12 @@ the raw-sample buffer) is here. Each control period Delta t has two phases, beca
 update needs the neighbours' messages of the same period (as in the simulator, where every
 message of step k is delivered within step k):
 
-* :func:`predict` (at the period's deadline): Algorithm 1 on the raw UWB samples that
+* ``predict`` (at the period's deadline): Algorithm 1 on the raw UWB samples that
   arrived during the period (a buffer of ``R`` rows, NaN where no sample; a NaN sample is a
   no-op of Algorithm 1), the range d_ij,k to each neighbour (NaN when no sample arrived
   from it this period: the relative filter then predicts only), the DKF prior
   (eq:predictDKF) and the message to broadcast;
-* :func:`update` (once the neighbours' messages of this period are in, or a collection
+* ``update`` (once the neighbours' messages of this period are in, or a collection
   window has passed): relative filters (eq:relative_measurement_cov ... eq:correctKFM), the
   DKF update (eq:updateDKF), liveness by timeout, the oscillator, the formation controller
   u = s(U1, u1) + s(U2, u2) and the yaw controller.

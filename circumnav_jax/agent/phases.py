@@ -88,7 +88,7 @@ def agent_update(state: AgentState, prior, meas: OwnMeasurements, inbox: Inbox, 
     count N use the freshest phase known through any path (phases are relayed), so a lost
     link alone does not make two agents claim the same slot. ``sharpness``: None (the exact
     saturation, what flies) or the smooth surrogate's p used by the tuning
-    (:func:`formation_control.saturate_xy`). ``running`` (simulation only; None onboard):
+    (:func:`~circumnav_jax.control.formation.saturate_xy`). ``running`` (simulation only; None onboard):
     the simulator's failure flag, False once the agent's quadrotor has failed and its
     computer stopped; nothing a stopped agent computes is flown or sent, so no truth
     reaches a running agent. A stopped agent's relative filters keep their state, and what
@@ -112,7 +112,7 @@ def agent_update(state: AgentState, prior, meas: OwnMeasurements, inbox: Inbox, 
       nbr_row: (M,) + A int, the table slots of its M neighbours.
       rel_filter: :class:`RelativeFilter` with its ``flat`` form (eq:predictKFM, eq:correctKFM).
       dkf_filter: :class:`TargetFilter` with its ``flat`` form (eq:updateDKF).
-      filt_params: :class:`RelFilterParams` of the relative filters.
+      filt_params: :class:`~circumnav_jax.estimation.relative_kf.RelFilterParams` of the relative filters.
       dkfp: :class:`DkfParams`.
       cp: :class:`ControlParams` (eq:oscillator, eq:formationtrackingcontrol, eq:yawcontrol).
       timeout_steps: int (or int array broadcast with A), liveness timeout in steps.

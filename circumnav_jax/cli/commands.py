@@ -190,23 +190,23 @@ def cmd_bench(args) -> int:
     configure(args.float32)
     import numpy as np
 
-    from circumnav_jax.bench import filters as bench, closed_loop as bcl
+    from circumnav_jax.bench import closed_loop as bench_closed_loop, filters as bench_filters
 
     dtype = np.float32 if args.float32 else np.float64
     t0 = time.perf_counter()
-    r = bench.run(trials=args.trials, steps=args.steps, repeats=args.repeats, dtype=dtype)
+    r = bench_filters.run(trials=args.trials, steps=args.steps, repeats=args.repeats, dtype=dtype)
     if args.closed_loop_trials > 0:
         say = (lambda m: None) if args.json else print
         say("closed loop (N = 3, 6) against the NumPy batched and filterpy loops ...")
-        cl = bcl.run_closed_loop_bench(trials=args.closed_loop_trials, steps=args.closed_loop_steps,
+        cl = bench_closed_loop.run_closed_loop_bench(trials=args.closed_loop_trials, steps=args.closed_loop_steps,
                                        repeats=args.repeats, dtype=dtype)
         r["closed_loop"] = cl
         r["compile_seconds"] = cl["3"]["compile_seconds"]
-        r["closed_loop_precision"] = bcl.float32_vs_float64(args.closed_loop_trials, args.closed_loop_steps,
+        r["closed_loop_precision"] = bench_closed_loop.float32_vs_float64(args.closed_loop_trials, args.closed_loop_steps,
                                                             args.repeats)
         sizes = [int(float(v)) for v in args.scaling.split(",")] if args.scaling != "none" else []
         if sizes:
-            r["scaling"] = bcl.scaling(sizes, steps=args.closed_loop_steps,
+            r["scaling"] = bench_closed_loop.scaling(sizes, steps=args.closed_loop_steps,
                                        progress=lambda row: say(f"  {row['trials']} trials: "
                                                                 f"{row['trial_steps_per_s'] / 1e3:.0f} k trial-steps/s, "
                                                                 f"peak {row['peak_rss_gib']:.2f} GiB"))

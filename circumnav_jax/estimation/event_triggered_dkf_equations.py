@@ -35,7 +35,7 @@ MODE_PREDICT_ONLY = 3
 
 
 class FlatNeighbours(NamedTuple):
-    """:class:`DkfNeighbours` as flat leaves whose first axis is the neighbour axis: mask;
+    """:class:`~circumnav_jax.estimation.event_triggered_dkf.DkfNeighbours` as flat leaves whose first axis is the neighbour axis: mask;
     q (2 leaves); R_q, the upper triangle (3); x_prior (4); P_prior, upper triangle (10);
     x_rel (4); P_rel (10).
 
@@ -60,7 +60,7 @@ class FlatNeighbours(NamedTuple):
 
 
 class FlatDkfInfo(NamedTuple):
-    """:class:`DkfInfo` as flat leaves, all of the own leaves' shape S.
+    """:class:`~circumnav_jax.estimation.event_triggered_dkf.DkfInfo` as flat leaves, all of the own leaves' shape S.
 
     Attributes:
       mode: S int32, one of the MODE_* codes.
@@ -82,9 +82,9 @@ def _flat_predict(flat, u_prev, params, dt: float):
     A = [[I, dt I], [0, I]] written out (upper triangle only); a non-finite u is replaced by 0.
 
     Args:
-      flat: 14 leaves of a shape S (:func:`flatten_state`), the posterior of step k-1.
+      flat: 14 leaves of a shape S (:func:`~circumnav_jax.estimation.event_triggered_dkf.flatten_state`), the posterior of step k-1.
       u_prev: 2 leaves (x, y) broadcastable to S, u_i,k-1 (m/s^2).
-      params: :class:`DkfParams` (q (4,) read).
+      params: :class:`~circumnav_jax.estimation.event_triggered_dkf.DkfParams` (q (4,) read).
       dt: filter period (s), a Python float (static).
     Returns:
       14 leaves of shape S: the prior xbar^i_i0, P^-_i0.
@@ -118,13 +118,13 @@ def _make_flat_update(mode: str):
         (eq:measrement_model_target, eq:indirect_measure, eq:indirect_estimate, eq:updateDKF).
 
         Args:
-          prior: 14 leaves of shape S (:func:`flatten_state`), own prior xbar^i_i0, P^-_i0;
+          prior: 14 leaves of shape S (:func:`~circumnav_jax.estimation.event_triggered_dkf.flatten_state`), own prior xbar^i_i0, P^-_i0;
             their dtype is the computation dtype.
-          inputs: 5 leaves of shape S (:func:`flatten_inputs`): own q_i0 (m; NaN when not
+          inputs: 5 leaves of shape S (:func:`~circumnav_jax.estimation.event_triggered_dkf.flatten_inputs`): own q_i0 (m; NaN when not
             visible) and the upper triangle of Sigma^i_i0,q (m^2).
           nb: :class:`FlatNeighbours`, leaves (M,) + S (sums over axis 0); a slot with mask
             False or any non-finite prior/relative leaf is left out.
-          params: :class:`DkfParams` (q (4,) only for the reverse-mode barrier, epsilon ()).
+          params: :class:`~circumnav_jax.estimation.event_triggered_dkf.DkfParams` (q (4,) only for the reverse-mode barrier, epsilon ()).
         Returns:
           (14 leaves of shape S, the posterior xhat^i_i0, P^+_i0 (the prior unchanged when
           nothing was fused); :class:`FlatDkfInfo` with leaves of shape S).

@@ -8,7 +8,7 @@ Per step k, agent i (paper Fig. 2, Sec. IV):
 3. updates with what arrived from its neighbours (eq:measrement_model_target, eq:updateDKF).
 
 The message exchange is synchronous within a step. Neighbours are the padded table
-``nbr`` of :func:`~circumnav_jax.sim.open_loop.neighbour_table` (all-to-all);
+``nbr`` of :func:`~circumnav_jax.agent.topology.neighbour_table` (all-to-all);
 ``link_ok`` (N, N-1) says whose message arrived (a lost packet is a False entry, and
 the DKF leaves that neighbour out of every sum). Agents only receive their own
 measurements and the messages: truth is not an argument of these functions.
@@ -67,11 +67,11 @@ def relative_step(filt: RelativeFilter, states, inputs: RelInputs, params):
 
     Args:
       filt: :class:`RelativeFilter` (its array ``step``, vmapped twice).
-      states: its state (e.g. :class:`RelState`) with leading axes (N, N-1).
+      states: its state (e.g. :class:`~circumnav_jax.estimation.relative_kf.RelState`) with leading axes (N, N-1).
       inputs: :class:`RelInputs` with leading axes (N, N-1) (:func:`relative_inputs`).
-      params: :class:`RelFilterParams`, shared (not vmapped).
+      params: :class:`~circumnav_jax.estimation.relative_kf.RelFilterParams`, shared (not vmapped).
     Returns:
-      (states, :class:`RelInfo`) with leading axes (N, N-1).
+      (states, :class:`~circumnav_jax.estimation.relative_kf.RelInfo`) with leading axes (N, N-1).
     """
     step = jax.vmap(jax.vmap(filt.step, in_axes=(0, 0, None)), in_axes=(0, 0, None))
     return step(states, inputs, params)

@@ -88,7 +88,7 @@ def joseph_update(xb, Pm, z, H, R, cotangent_one=None):
 
 
 def _errors_in_variables_correction(xs, Ps, delta, sig_d, r0):
-    """Bias-compensation step of :func:`bias_compensated_kf` (see its docstring).
+    """Bias-compensation step of :func:`~circumnav_jax.estimation.relative_kf.bias_compensated_kf` (see its docstring).
 
     P_bc = P_s + C W C',  W = (r0 I - Sigma P_pp)^-1 Sigma,  C = P_s[:, :2],
     x_bc = x_s + P_bc[:, :2] Sigma (p_s - delta) / r0,

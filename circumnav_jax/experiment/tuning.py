@@ -17,7 +17,7 @@ control effort ((m/s^2)^2). Weights :class:`Weights` (default 1, 1, 1, 0.01).
 Where the loop is not differentiable:
 * the saturation s(U, u) = min(U, ||u||) u / ||u|| has a kink at ||u|| = U: the gradient is
   taken through its smooth surrogate (1 + (||u||/U)^p)^(-1/p) u with sharpness p
-  (:func:`formation_control.saturate_xy`, default p = 20);
+  (:func:`~circumnav_jax.control.formation.saturate_xy`, default p = 20);
 * visibility (field of view, occluders), the event trigger, the UWB gate of Algorithm 1,
   packet loss and the liveness timeout are piecewise constant in the parameters: their
   derivative is zero almost everywhere and the gradient is the pathwise one with these

@@ -57,7 +57,7 @@ TERMS = ("radius", "spacing", "target", "effort")
 
 
 def objective_reduce(rho, dtype):
-    """(acc0, update) for :func:`simulate_closed_loop`: running sums of the four terms, each
+    """(acc0, update) for :func:`~circumnav_jax.sim.closed_loop.simulate_closed_loop`: running sums of the four terms, each
     a mean over the live quadrotors of the step. ``update`` is written on a trailing batch of
     trials (``update.batched``: the loop calls it on the whole batch, not through vmap)."""
 

@@ -13,7 +13,7 @@ pass. ``one`` must be exactly 1 and unknown to the compiler: :func:`runtime_one`
 from a traced input. x / 1 is exact in IEEE arithmetic, so the derivative is unchanged; only
 the order of the sums XLA emits can move it in the last bits.
 
-Where they are: in :func:`closed_loop.agent_update` (the relative filters' and the DKF's
+Where they are: in :func:`~circumnav_jax.agent.phases.agent_update` (the relative filters' and the DKF's
 outputs, the DKF prior, the neighbours' phases, the command), at the UWB links' end points
 in the closed-loop step, in the relative filters' flat step (the prior, the measurement,
 S^-1, K and M of the Joseph update) and in the DKF update (the indirect priors; in the

@@ -9,7 +9,7 @@ Two independent re-implementations of :func:`circumnav_jax.reference.numpy_loop.
   NumPy array operations over the trials, agents and neighbour slots at once. Python loops
   run only over time, neighbour slots (the phase relay) and the raw UWB samples of a period
   (Algorithm 1 in place, :func:`_uwb_period_batched`: the results of
-  :func:`numpy_reference.uwb_filter_period_numpy`, 1.5x faster at B = 256 and 15 links).
+  :func:`~circumnav_jax.reference.numpy_filters.uwb_filter_period_numpy`, 1.5x faster at B = 256 and 15 links).
   Measured choices (one core, float64): the 4x4 inverses are written in closed form (cofactors) on the last
   two axes, 3.5x faster than ``np.linalg.inv`` on a stack of 9216 SPD 4x4 matrices (2.2 ms
   against 7.6 ms, same to 1e-12), and so are the 3x3 innovation covariance and the 2x2
@@ -21,13 +21,13 @@ Two independent re-implementations of :func:`circumnav_jax.reference.numpy_loop.
   per-step F, B, Q, H(delta), R of the modified KF) and the DKF's prediction
   (eq:predictDKF) and own-measurement Kalman update (eq:direct_measure) are filterpy's too;
   the covariance-intersection parts of the ci-mode DKF are NumPy as in
-  :func:`numpy_reference.dkf_step_numpy`.
+  :func:`~circumnav_jax.reference.numpy_filters.dkf_step_numpy`.
 
 Both take the world (truth and raw sensors) from :mod:`circumnav_jax.reference.numpy_world`,
-shared with :func:`closed_loop_numpy`; only the agents are written again. Only the default
+shared with :func:`~circumnav_jax.reference.numpy_loop.closed_loop_numpy`; only the agents are written again. Only the default
 filters (modified KF, covariance-intersection DKF) are covered, with failures, packet loss,
 adjacency, occluders (circles and boxes) and a walking target. Both
-return the dict of :func:`closed_loop_numpy` (x_quads, x_target, u, theta, p_i0_hat), the
+return the dict of :func:`~circumnav_jax.reference.numpy_loop.closed_loop_numpy` (x_quads, x_target, u, theta, p_i0_hat), the
 batched one with a leading B axis. Imports no JAX.
 """
 
@@ -146,7 +146,7 @@ def _uwb_period_batched(d, n_rej, raw, sigma_star, beta, reset_after):
     averaged in with weight 1 - beta (Line 4), else rejected (Line 5); the first finite
     sample is taken as is; ``reset_after`` consecutive rejections reset to the raw sample; a
     non-finite sample is skipped. Same semantics as
-    :func:`numpy_reference.uwb_filter_period_numpy`; returns d_ij,k (Lines 6-7)."""
+    :func:`~circumnav_jax.reference.numpy_filters.uwb_filter_period_numpy`; returns d_ij,k (Lines 6-7)."""
     gate = 3.0 * sigma_star
     for r in range(raw.shape[-1]):
         x = raw[..., r]
@@ -168,7 +168,7 @@ def _uwb_period_batched(d, n_rej, raw, sigma_star, beta, reset_after):
 def _modified_kf_batched(x, P, d_prev, k, d, delta, u, fp, dt):
     """One modified-KF step (eq:predictKFM, eq:correctKFM with z, H from
     eq:relative_measurement_uav and Sigma from eq:relative_measurement_covariance) for filters
-    on any leading axes; semantics of :func:`numpy_reference.kf_step` ('modified_kf')."""
+    on any leading axes; semantics of :func:`~circumnav_jax.reference.numpy_filters.kf_step` ('modified_kf')."""
     finite_u = np.all(np.isfinite(u), -1)
     valid = np.isfinite(d) & np.all(np.isfinite(delta), -1) & finite_u & np.isfinite(d_prev)
     u_s = np.where(finite_u[..., None], u, 0.0)
@@ -219,7 +219,7 @@ def _modified_kf_batched(x, P, d_prev, k, d, delta, u, fp, dt):
 def _ci_dkf_batched(xb, Pm, q, Rq, nb_ok, prior_ok, q_j, Rq_j, xp_j, Pp_j, x_rel, P_rel):
     """ci-mode DKF update (eq:measrement_model_target, eq:updateDKF fused by covariance
     intersection) for (B, N) agents from their priors xb, Pm (eq:predictDKF), as
-    :func:`numpy_reference.dkf_step_numpy` ('ci'); neighbour fields have an M axis; ``prior_ok``
+    :func:`~circumnav_jax.reference.numpy_filters.dkf_step_numpy` ('ci'); neighbour fields have an M axis; ``prior_ok``
     (B, N, M): the neighbour's prior is finite."""
     def fin(a, axes):  # every entry finite (a sum of finite entries is finite short of overflow)
         return np.isfinite(a.sum(axes))
@@ -327,7 +327,7 @@ def _setup(scenario, params, cl):
 
 
 def closed_loop_numpy_batched(noise, scenario, params, cl, n_steps: int | None = None) -> dict:
-    """The closed loop of :func:`numpy_reference_loop.closed_loop_numpy` for B trials at once.
+    """The closed loop of :func:`~circumnav_jax.reference.numpy_loop.closed_loop_numpy` for B trials at once.
 
     ``noise``: a LoopNoise (or dict of its fields) whose every field has a leading trial axis B.
     One step k -> k+1 as in :mod:`circumnav_jax.sim.closed_loop`: truth (eq:dynamic_uav, the
@@ -458,8 +458,8 @@ def closed_loop_filterpy(noise, scenario, params, cl, n_steps: int | None = None
     a filterpy update with H = C = [I 0] (eq:direct_measure); the indirect measurement
     (eq:indirect_measure, fused with the prior by covariance intersection) and the final
     covariance intersection with the neighbours' indirect priors are NumPy as in
-    :func:`numpy_reference.dkf_step_numpy` ('ci'). Everything else as
-    :func:`numpy_reference_loop.closed_loop_numpy`; same return dict (no batch axis).
+    :func:`~circumnav_jax.reference.numpy_filters.dkf_step_numpy` ('ci'). Everything else as
+    :func:`~circumnav_jax.reference.numpy_loop.closed_loop_numpy`; same return dict (no batch axis).
     """
     from filterpy.kalman import KalmanFilter
 

@@ -51,7 +51,7 @@ NUMPY_FILTERS = ("rls", "kf", "modified_kf", "bias_compensated_kf")
 
 
 class NpRelState(NamedTuple):
-    """x (B, 4), P (B, 4, 4), d_prev (B,), k (B,): as :class:`relative_kf.RelState`."""
+    """x (B, 4), P (B, 4, 4), d_prev (B,), k (B,): as :class:`~circumnav_jax.estimation.relative_kf.RelState`."""
 
     x: np.ndarray
     P: np.ndarray
@@ -60,7 +60,7 @@ class NpRelState(NamedTuple):
 
 
 class NpRlsState(NamedTuple):
-    """As :class:`rls.RlsState`, batched: x (B, 4), P (B, 4, 4), theta (B, 2),
+    """As :class:`~circumnav_jax.estimation.rls.RlsState`, batched: x (B, 4), P (B, 4, 4), theta (B, 2),
     P_theta (B, 2, 2), s (B, 2), d_prev (B,), k (B,)."""
 
     x: np.ndarray

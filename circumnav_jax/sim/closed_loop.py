@@ -245,7 +245,7 @@ def simulate_closed_loop(key, scenario: Scenario, params: Params, cl: ClosedLoop
     carry (and the two small values named in :data:`REMAT_SAVED`) and recompute the step
     (memory O(T x carry), about 30 % faster here than storing every intermediate);
     ``smooth_saturation`` p replaces the norm clip s(U, u) by its smooth surrogate
-    (:func:`formation_control.saturate_xy`; None: the exact clip).
+    (:func:`~circumnav_jax.control.formation.saturate_xy`; None: the exact clip).
     Returns the stacked :class:`LoopRecord` (T, ...) when neither is given, else
     ``(acc, records)`` (acc None without reduce, records None without record); with a
     batch of keys every output has a leading axis B.

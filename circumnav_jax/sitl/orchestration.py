@@ -148,22 +148,27 @@ def run_sitl(n_agents: int = 3, duration_s: float = 60.0, *, fail_slot: int | No
                                       stderr=open(os.path.join(out_dir, f"agent{i}.stderr"), "w"), text=True))
     world = None
     try:
-        deadline = time.time() + startup_timeout_s
-        for i, p in enumerate(procs):
-            line = _readline(p, max(1.0, deadline - time.time()))
-            if not line or line.strip() != "READY":
-                raise RuntimeError(f"runtime {i} did not become ready (got {line!r}); see {out_dir}/agent{i}.stderr")
-        t_ready = time.time()
-        t0 = time.time() + 8.0  # world start-up (~2 s) + 3 s preflight (stream, OFFBOARD, arm) + margin
-        wcfg = {"n_agents": n_agents, "t0": t0, "duration_s": duration_s, "fail_slot": fail_slot,
+        # the world starts with the runtimes, before t0 is known: its imports overlap their
+        # start-up, and the clock starts only once every process has said READY
+        wcfg = {"n_agents": n_agents, "t0": None, "duration_s": duration_s, "fail_slot": fail_slot,
                 "fail_at_s": fail_at_s, "seed": seed, "mav_ports": mav, "feed_ports": feed, "out_dir": out_dir}
         wpath = os.path.join(out_dir, "world_config.json")
         with open(wpath, "w") as fh:
             json.dump(wcfg, fh, indent=1)
         world = subprocess.Popen([sys.executable, "-m", "circumnav_jax.sitl.world", wpath], env=env,
-                                 stdout=open(os.path.join(out_dir, "world.stdout"), "w"),
-                                 stderr=open(os.path.join(out_dir, "world.stderr"), "w"))
-        for p in procs:
+                                 stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                 stderr=open(os.path.join(out_dir, "world.stderr"), "w"), text=True)
+        deadline = time.time() + startup_timeout_s
+        for i, p in enumerate(procs):
+            line = _readline(p, max(1.0, deadline - time.time()))
+            if not line or line.strip() != "READY":
+                raise RuntimeError(f"runtime {i} did not become ready (got {line!r}); see {out_dir}/agent{i}.stderr")
+        line = _readline(world, max(1.0, deadline - time.time()))
+        if not line or line.strip() != "READY":
+            raise RuntimeError(f"the world did not become ready (got {line!r}); see {out_dir}/world.stderr")
+        t_ready = time.time()
+        t0 = time.time() + 8.0  # the world's vehicles and feeds (< 1 s) + 3 s preflight (stream, OFFBOARD, arm) + margin
+        for p in procs + [world]:
             p.stdin.write(f"START {t0!r}\n")
             p.stdin.flush()
         bar = None
@@ -204,7 +209,9 @@ def run_sitl(n_agents: int = 3, duration_s: float = 60.0, *, fail_slot: int | No
                 p.wait(timeout=20)
             except subprocess.TimeoutExpired:
                 p.kill()
-        world.wait(timeout=30)
+        out_text, _ = world.communicate(timeout=30)  # its summary (the rest of its stdout)
+        with open(os.path.join(out_dir, "world.stdout"), "w") as fh:
+            fh.write(out_text or "")
     finally:
         for p in procs + ([world] if world else []):
             if p.poll() is None:
@@ -257,7 +264,7 @@ def run_sitl(n_agents: int = 3, duration_s: float = 60.0, *, fail_slot: int | No
 
 def _send_forged(manifest, port, now):
     """Two packets a forger would send to agent 0: unsigned, and signed with the wrong key."""
-    from circumnav_onboard import link as L
+    from circumnav_onboard import link
     from circumnav_onboard.runtime import link_schema
     from circumnav_onboard.udp import udp_socket
 
@@ -265,7 +272,7 @@ def _send_forged(manifest, port, now):
     fields = {n: np.zeros(s) for n, s in schema.fields}
     with udp_socket(proto=0) as s:  # the default protocol, unbound
         for key in (None, secrets.token_bytes(32)):
-            s.sendto(L.encode(schema, 1, 10 ** 6, now, fields, key=key), ("127.0.0.1", port))
+            s.sendto(link.encode(schema, 1, 10 ** 6, now, fields, key=key), ("127.0.0.1", port))
 
 
 def _fmt(v, f="{:.3f}"):

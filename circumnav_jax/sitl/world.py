@@ -450,10 +450,23 @@ def run_world(config: dict, stop: threading.Event | None = None, *, vehicle_fact
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if len(argv) != 1 or argv[0] in ("-h", "--help"):
-        print("usage: python -m circumnav_jax.sitl.world CONFIG.json", file=sys.stderr)
+        print("usage: python -m circumnav_jax.sitl.world CONFIG.json (t0 null: READY, then START <t0> on stdin)",
+              file=sys.stderr)
         return 2
     with open(argv[0], encoding="utf-8") as f:
         config = json.load(f)
+    if config.get("t0") is None:
+        # started ahead of the clock: do the slow part (imports of the study's defaults) now, say
+        # READY, and take t0 from a "START <t0>" line on stdin, as the runtimes do
+        from circumnav_jax.sitl.config import default_config
+
+        default_config()
+        print("READY", flush=True)
+        words = sys.stdin.readline().split()
+        if len(words) != 2 or words[0] != "START":
+            print(f"expected 'START <t0>' on stdin, got {' '.join(words)!r}", file=sys.stderr)
+            return 2
+        config = {**config, "t0": float(words[1])}
     stop = threading.Event()
 
     def on_signal(signum, frame):  # noqa: ARG001

@@ -274,7 +274,11 @@ def test_a_truncated_frame_does_not_hide_the_next(first, cut, second):
     parser = us.LinkTrackParser()
     got = parser.feed(head + b) + parser.flush()
     assert got[-1] == second and got[-1].raw == b
-    assert parser.stats.truncated + parser.stats.checksum_failures >= 1
+    # the cut frame is rejected and counted (as truncated, a checksum failure, or -- when the
+    # bytes spanning into the next frame happen to sum to a valid checksum -- a node-count
+    # mismatch), and its bytes, only its bytes, are skipped
+    assert parser.stats.rejected_total >= 1, parser.stats
+    assert parser.stats.bytes_skipped == len(head) and parser.stats.bytes_in_frames == len(b), parser.stats
     assert_accounting(parser)
 
 

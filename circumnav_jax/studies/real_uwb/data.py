@@ -107,7 +107,7 @@ def prepare(exp: miluv.Experiment, period: float = 0.1, burn_in_s: float = 30.0)
 def dense_arrays(arrays: PairArrays, grid_t, period: float = 0.1) -> PairArrays:
     """The same pairs with a (synthetic) range event at every grid point, for the
     dense-range variant: ev_gt = the true planar centre distance ||p_ij||, no height,
-    no lever arm (ranges are drawn as gt + Gaussian noise in :func:`trial`). Same shapes
+    no lever arm (ranges are drawn as gt + Gaussian noise in :func:`~circumnav_jax.studies.real_uwb.per_trial.trial`). Same shapes
     as ``arrays`` (events are padded to the grid length), so one compilation serves both."""
     K = arrays.ev_t.shape[1]
     P, M = arrays.grid_tidx.shape

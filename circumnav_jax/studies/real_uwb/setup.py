@@ -68,7 +68,7 @@ class Variant(NamedTuple):
 
     gauss_ranges: 1 to replace the real ranges by gt_range + N(0, gauss_sigma^2).
     lever_mode: 0 ignore the lever arms, 1 along the filter's prior direction, 2 true direction.
-    scale_params: 1 to scale the per-0.1 s filter parameters to each step (:func:`event_params`),
+    scale_params: 1 to scale the per-0.1 s filter parameters to each step (:func:`~circumnav_jax.studies.real_uwb.per_trial.event_params`),
       0 to use them per event as they are.
     """
 
