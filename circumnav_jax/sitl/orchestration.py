@@ -12,8 +12,8 @@ What runs, each in its own process, on loopback UDP:
   the neighbour link (HMAC-SHA256 on, a fresh random key per run).
 
 Sequence: export -> start the runtimes (they load, check, compile and warm up the
-artifacts, then print READY) -> pick t0 a few seconds ahead -> start the world -> send
-``START t0`` -> the runtimes stream setpoints, switch their vehicles to OFFBOARD and arm
+artifacts, then print READY) and the world (it imports its models, then prints READY) ->
+once all are READY, pick t0 a few seconds ahead and send ``START t0`` to each -> the runtimes stream setpoints, switch their vehicles to OFFBOARD and arm
 before t0 -> the formation runs from t0 for ``duration_s`` -> at ``fail_at_s`` the world
 fails one vehicle (it stops, no ranges, no detections) and that agent's runtime is killed
 (SIGKILL, a crash) -> at t0 + duration the others get SIGTERM (Hold, a clean stop) and

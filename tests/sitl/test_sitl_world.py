@@ -322,6 +322,7 @@ def short_run(tmp_path_factory):
         mav_socks.append(s)
     rxs = [F.FeedReceiver(("127.0.0.1", port), own_id=i, rcvbuf=1 << 20) for i, port in enumerate(p[2:])]
     C.default_config()  # the study's defaults import JAX (seconds): not inside the timed run
+    W._default_vehicle_factory()  # nor the vehicles' MAVLink (pymavlink) import
     t0 = time.time() + 0.3
     cfg = dict(n_agents=2, t0=t0, duration_s=2.6, fail_slot=1, fail_at_s=1.6, seed=3, mav_ports=p[:2],
                feed_ports=p[2:], out_dir=str(out), path=dict(speed=0.0, jitter=0.0), occluders=dict(circles=[]))
