@@ -265,14 +265,23 @@ def cmd_sitl(args) -> int:
     from circumnav_jax.sitl.orchestration import run_sitl
 
     fail = None if args.no_failure else args.fail_slot
-    r = run_sitl(args.agents, args.duration, fail_slot=fail, fail_at_s=args.fail_at, seed=args.seed,
-                 out_dir=args.out, tuned_path=args.params, progress=not args.json and sys.stderr.isatty())
+    from circumnav_jax.sitl.px4_sitl import Px4NotFound
+
+    try:
+        r = run_sitl(args.agents, args.duration, fail_slot=fail, fail_at_s=args.fail_at, seed=args.seed,
+                     out_dir=args.out, tuned_path=args.params, progress=not args.json and sys.stderr.isatty(),
+                     autopilot=args.autopilot, px4_path=args.px4)
+    except Px4NotFound as e:
+        print(f"circumnav: error: {e}", file=sys.stderr)
+        return 2
     if args.json:
-        _print_json({k: r[k] for k in ("radius_rms", "spacing_err_deg", "spacing_tail_max_deg", "reform_seconds",
-                                       "min_sep", "step_latency_p99_ms", "jitter_p99_ms", "overruns",
-                                       "failsafe_events", "handshake", "bounds", "seconds", "out_dir")})
+        _print_json({k: r[k] for k in ("autopilot", "radius_rms", "spacing_err_deg", "spacing_tail_max_deg",
+                                       "reform_seconds", "min_separation", "min_sep", "failed_agent_mode",
+                                       "failed_agent_controlled", "failed_vehicle", "handshake_seconds",
+                                       "step_latency_p99_ms", "jitter_p99_ms", "overruns", "failsafe_events",
+                                       "handshake", "bounds", "seconds", "out_dir")})
     else:
-        print(f"SITL {args.agents} agents, {args.duration:g} s: radius RMS {r['radius_rms']:.3f} m, spacing "
+        print(f"SITL ({r['autopilot']}) {args.agents} agents, {args.duration:g} s: radius RMS {r['radius_rms']:.3f} m, spacing "
               f"{r['spacing_err_deg']:.2f} deg (last 10 s max {r['spacing_tail_max_deg']:.2f}), re-formed in "
               f"{r['reform_seconds']} s; step latency p99 {r['step_latency_p99_ms']:.3f} ms, jitter p99 "
               f"{r['jitter_p99_ms']:.3f} ms; {len(r['failsafe_events'])} failsafe events -> {args.out}/report.md")

@@ -135,7 +135,12 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--json", action="store_true")
     e.set_defaults(func=cmd_export)
 
-    si = sub.add_parser("sitl", help="software-in-the-loop: onboard runtimes flying PX4-like test vehicles")
+    si = sub.add_parser("sitl", help="software-in-the-loop: onboard runtimes flying test vehicles or real PX4 SITL")
+    si.add_argument("--autopilot", choices=["test", "px4"], default="test",
+                    help="test: the PX4-like test vehicles (fast); px4: one real PX4 SITL (SIH) instance per agent")
+    si.add_argument("--px4", default=None, metavar="PATH",
+                    help="a PX4 SITL build (bin/px4 + etc/) or the directory with px4-sih.tar.xz (default: "
+                         "$CIRCUMNAV_PX4, then ../shared/px4-sitl in a checkout)")
     si.add_argument("--agents", type=_positive_int, default=3)
     si.add_argument("--duration", type=float, default=60.0, help="seconds of formation flight (real time)")
     si.add_argument("--fail-slot", type=int, default=2, help="the agent that fails (default 2)")

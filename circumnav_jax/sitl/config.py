@@ -17,8 +17,11 @@ DT = 1.0 / TICK_HZ
 
 REQUIRED_KEYS = ("n_agents", "t0", "duration_s", "mav_ports", "feed_ports", "out_dir")
 OPTIONAL_KEYS = ("fail_slot", "fail_at_s", "seed", "noise", "stereo", "path", "occluders", "init_radius",
-                 "altitude_m", "host", "vehicle", "metrics", "flush_every_s", "max_backlog_s", "plot")
-VEHICLE_KEYS = ("vio_sigma", "com_of_loss_t", "telemetry_hz", "kv", "kp", "a_max")
+                 "altitude_m", "host", "vehicle", "metrics", "flush_every_s", "max_backlog_s", "plot",
+                 "autopilot", "failure", "sysids", "linger_s")
+VEHICLE_KEYS = ("vio_sigma", "com_of_loss_t", "telemetry_hz", "kv", "kp", "a_max", "global_position")
+AUTOPILOTS = ("test", "px4")
+FAILURES = ("crash", "runtime")
 METRIC_KEYS = ("rho", "settle_s", "reform_tol_deg", "hold_s")
 
 
@@ -40,7 +43,7 @@ def _study_defaults():
 def default_config() -> dict:
     """Every optional key with its default (the required ones are absent)."""
     d = _study_defaults()
-    return dict(fail_slot=None, fail_at_s=None, seed=0, init_radius=3.0, altitude_m=0.0, host="127.0.0.1",
+    return dict(linger_s=0.0, autopilot="test", failure="crash", sysids=None, fail_slot=None, fail_at_s=None, seed=0, init_radius=3.0, altitude_m=0.0, host="127.0.0.1",
                 vehicle={}, metrics=dict(rho=3.0, settle_s=15.0, reform_tol_deg=10.0, hold_s=10.0),
                 flush_every_s=10.0, max_backlog_s=0.25, plot=True, **d)
 
@@ -171,7 +174,31 @@ def validate_config(config: dict) -> dict:
         raise _err("host", "must be a host name or address", host)
     out["host"] = host
     veh = _sub("vehicle", cfg.get("vehicle"), {}, VEHICLE_KEYS)
+    gp = veh.pop("global_position", None)
     out["vehicle"] = {k: _num(f"vehicle.{k}", v, lo=0.0) for k, v in veh.items()}
+    if gp is not None:
+        if not isinstance(gp, bool):
+            raise _err("vehicle.global_position", "must be true or false", gp)
+        out["vehicle"]["global_position"] = gp
+    out["linger_s"] = _num("linger_s", cfg.get("linger_s", d["linger_s"]), lo=0.0)
+    ap = cfg.get("autopilot", d["autopilot"])
+    if ap not in AUTOPILOTS:
+        raise _err("autopilot", f"must be one of {list(AUTOPILOTS)}", ap)
+    out["autopilot"] = ap
+    if ap == "px4" and out["vehicle"]:
+        raise _err("vehicle", "has no meaning with autopilot 'px4' (PX4 flies its own vehicle)", out["vehicle"])
+    fl = cfg.get("failure", "runtime" if ap == "px4" else d["failure"])
+    if fl not in FAILURES or (ap == "px4" and fl != "runtime"):
+        raise _err("failure", "must be 'crash' (the test vehicle stops) or 'runtime' (only the runtime dies; "
+                   "the autopilot's failsafe flies on)" + ("; with PX4 only 'runtime'" if ap == "px4" else ""), fl)
+    out["failure"] = fl
+    sy = cfg.get("sysids")
+    if sy is None:
+        out["sysids"] = list(range(1, n + 1))
+    else:
+        if not isinstance(sy, (list, tuple)) or len(sy) != n:
+            raise _err("sysids", f"must be a list of n_agents = {n} MAVLink system ids", sy)
+        out["sysids"] = [_int(f"sysids[{i}]", v, 1, 255) for i, v in enumerate(sy)]
     met = _sub("metrics", cfg.get("metrics"), d["metrics"], METRIC_KEYS)
     out["metrics"] = {k: _num(f"metrics.{k}", v, lo=0.0) for k, v in met.items()}
     out["flush_every_s"] = _num("flush_every_s", cfg.get("flush_every_s", d["flush_every_s"]), lo=0.0, lo_open=True)

@@ -1,9 +1,13 @@
-"""``circumnav sitl``: the software-in-the-loop run of the onboard runtime with test vehicles.
+"""``circumnav sitl``: the software-in-the-loop run of the onboard runtime, flying test vehicles
+or real PX4 SITL instances (``--autopilot px4``).
 
 What runs, each in its own process, on loopback UDP:
 
+* with ``autopilot="px4"``: N PX4 SITL SIH instances (:mod:`circumnav_jax.sitl.px4_sitl`),
+  each in its own working directory; the runtimes talk MAVLink to them, the world reads
+  their ground truth (:mod:`circumnav_jax.sitl.px4_vehicle`);
 * the world (:mod:`circumnav_jax.sitl.world`): N PX4-like test vehicles
-  (:mod:`circumnav_jax.sitl.test_vehicle`; a test fixture, not PX4), the walking target of
+  (:mod:`circumnav_jax.sitl.test_vehicle`; a test fixture, not PX4) or the PX4s' truth, the walking target of
   the circumnavigation study past its occluders, the UWB ranges and stereo detections from
   the simulator's sensor models, sent to each agent over the sensor feed
   (:mod:`circumnav_onboard.feed`), the failure, and the truth log;
@@ -89,14 +93,22 @@ def _readline(proc, timeout):
 def run_sitl(n_agents: int = 3, duration_s: float = 60.0, *, fail_slot: int | None = 2, fail_at_s: float | None = None,
              seed: int = 0, out_dir: str = "sitl_out", tuned_path: str | None = None, settle_s: float = 15.0,
              progress: bool = False, startup_timeout_s: float = 300.0, test_faults: dict | None = None,
-             freeze: dict | None = None, failsafe: dict | None = None, forge_at_s: float | None = None) -> dict:
+             freeze: dict | None = None, failsafe: dict | None = None, forge_at_s: float | None = None,
+             autopilot: str = "test", px4_path: str | None = None, failure: str | None = None,
+             vehicle: dict | None = None, preflight_s: float = 10.0) -> dict:
     """Run the SITL (module docstring) and return its report; x64 must be enabled (for the export).
 
     Test hooks: ``test_faults`` {agent: runtime test_faults (see circumnav_onboard.runtime
     FAULT_HOOKS)}; ``freeze`` {agent: [t_from, t_to]}: that runtime process is stopped
     (SIGSTOP) and resumed (SIGCONT), a frozen neighbour; ``failsafe``: runtime failsafe
     settings for every agent; ``forge_at_s``: at that time an unsigned packet and one signed
-    with a wrong key, both claiming to be agent 1, are sent to agent 0's link port."""
+    with a wrong key, both claiming to be agent 1, are sent to agent 0's link port.
+
+    ``autopilot``: "test" (the test vehicles in the world process) or "px4" (one real PX4 SITL
+    SIH instance per agent, :mod:`circumnav_jax.sitl.px4_sitl`, found through ``px4_path``,
+    $CIRCUMNAV_PX4 or ../shared/px4-sitl). ``failure``: "crash" (the test vehicle stops dead)
+    or "runtime" (only the agent's runtime is killed and the autopilot's failsafe flies on;
+    the only one with PX4, and its default). ``vehicle``: extra test-vehicle settings."""
     from circumnav_jax.agent.export import export_agent
     from circumnav_jax.sim.closed_loop import default_closed_loop_params
     from circumnav_jax.sim.scenario import default_params
@@ -107,6 +119,14 @@ def run_sitl(n_agents: int = 3, duration_s: float = 60.0, *, fail_slot: int | No
         raise ValueError(f"--agents must be at least 2 (got {n_agents})")
     if duration_s <= 0:
         raise ValueError(f"--duration must be positive (got {duration_s})")
+    if autopilot not in ("test", "px4"):
+        raise ValueError(f"--autopilot must be 'test' or 'px4' (got {autopilot!r})")
+    px4_root = None
+    if autopilot == "px4":
+        from circumnav_jax.sitl.px4_sitl import find_px4
+
+        px4_root = find_px4(px4_path)  # Px4NotFound (a FileNotFoundError) says how to get one
+    failure = failure or ("runtime" if autopilot == "px4" else "crash")
     if fail_slot is not None and not 0 <= fail_slot < n_agents:
         raise ValueError(f"--fail-slot {fail_slot} is not an agent of 0..{n_agents - 1}")
     fail_at_s = duration_s / 2 if fail_at_s is None else float(fail_at_s)
@@ -121,10 +141,20 @@ def run_sitl(n_agents: int = 3, duration_s: float = 60.0, *, fail_slot: int | No
                             tuned=tuned, tuned_path=tuned_path)
     ports = free_udp_ports(3 * n_agents)
     mav, feed, lnk = ports[:n_agents], ports[n_agents:2 * n_agents], ports[2 * n_agents:]
+    px4 = None
+    sysids = [i + 1 for i in range(n_agents)]
+    world_ports = mav
+    if autopilot == "px4":
+        from circumnav_jax.sitl.px4_sitl import Px4Instances, instance_ports
+
+        px4 = Px4Instances(px4_root, n_agents, out_dir).start()  # boots while the runtimes warm up
+        mav = [instance_ports(i)["offboard_remote"] for i in px4.instances]
+        world_ports = [instance_ports(i)["sih_remote"] for i in px4.instances]
+        sysids = [i + 1 for i in px4.instances]
     key = secrets.token_hex(32)
     from circumnav_jax.studies.circumnavigation import WAYPOINTS
 
-    p0, _ = initial_poses(n_agents, WAYPOINTS[0])  # the launch layout, surveyed
+    p0, yaw0 = initial_poses(n_agents, WAYPOINTS[0])  # the launch layout and headings, surveyed
     env = _onboard_env()
     procs, cfg_paths = [], []
     for i in range(n_agents):
@@ -135,7 +165,8 @@ def run_sitl(n_agents: int = 3, duration_s: float = 60.0, *, fail_slot: int | No
                         "hmac_key": key, "max_age_s": 0.3},
                "duration_s": None, "log": os.path.join(out_dir, f"agent{i}.cnlog"),
                "stats": os.path.join(out_dir, f"agent{i}.stats.json"), "test_faults": (test_faults or {}).get(i, {}),
-               "failsafe": failsafe or {}}
+               "failsafe": failsafe or {}, "vehicle_sysid": sysids[i], "preflight_s": preflight_s,
+               "launch_yaw": float(yaw0[i])}
         for f in (cfg["log"], cfg["stats"]):
             if os.path.exists(f):
                 os.remove(f)
@@ -143,15 +174,20 @@ def run_sitl(n_agents: int = 3, duration_s: float = 60.0, *, fail_slot: int | No
         with open(path, "w") as fh:
             json.dump(cfg, fh, indent=1)
         cfg_paths.append(path)
-        procs.append(subprocess.Popen([sys.executable, "-m", "circumnav_onboard.runtime", path], env=env,
-                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                      stderr=open(os.path.join(out_dir, f"agent{i}.stderr"), "w"), text=True))
     world = None
     try:
+        for i, path in enumerate(cfg_paths):
+            procs.append(subprocess.Popen([sys.executable, "-m", "circumnav_onboard.runtime", path], env=env,
+                                          stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                          stderr=open(os.path.join(out_dir, f"agent{i}.stderr"), "w"), text=True))
         # the world starts with the runtimes, before t0 is known: its imports overlap their
         # start-up, and the clock starts only once every process has said READY
         wcfg = {"n_agents": n_agents, "t0": None, "duration_s": duration_s, "fail_slot": fail_slot,
-                "fail_at_s": fail_at_s, "seed": seed, "mav_ports": mav, "feed_ports": feed, "out_dir": out_dir}
+                "fail_at_s": fail_at_s, "seed": seed, "mav_ports": world_ports, "feed_ports": feed, "out_dir": out_dir,
+                "autopilot": autopilot, "failure": failure, "sysids": sysids,
+                "linger_s": 6.0}  # vehicles served while the runtimes hand over (Hold/Land) at the end
+        if vehicle:
+            wcfg["vehicle"] = vehicle
         wpath = os.path.join(out_dir, "world_config.json")
         with open(wpath, "w") as fh:
             json.dump(wcfg, fh, indent=1)
@@ -167,7 +203,10 @@ def run_sitl(n_agents: int = 3, duration_s: float = 60.0, *, fail_slot: int | No
         if not line or line.strip() != "READY":
             raise RuntimeError(f"the world did not become ready (got {line!r}); see {out_dir}/world.stderr")
         t_ready = time.time()
-        t0 = time.time() + 8.0  # the world's vehicles and feeds (< 1 s) + 3 s preflight (stream, OFFBOARD, arm) + margin
+        if px4 is not None:
+            px4.check_alive()
+        # the world's vehicles and feeds (< 1 s) + the preflight (parameters, stream, OFFBOARD, arm, takeoff)
+        t0 = time.time() + 2.0 + preflight_s
         for p in procs + [world]:
             p.stdin.write(f"START {t0!r}\n")
             p.stdin.flush()
@@ -195,6 +234,8 @@ def run_sitl(n_agents: int = 3, duration_s: float = 60.0, *, fail_slot: int | No
             if bar is not None:
                 bar.n = int(min(max(t, 0), duration_s))
                 bar.refresh()
+            if px4 is not None:
+                px4.check_alive()
             if world.poll() is not None and world.returncode != 0:
                 raise RuntimeError(f"the world process failed; see {out_dir}/world.stderr")
             time.sleep(0.05)
@@ -216,6 +257,8 @@ def run_sitl(n_agents: int = 3, duration_s: float = 60.0, *, fail_slot: int | No
         for p in procs + ([world] if world else []):
             if p.poll() is None:
                 p.kill()
+        if px4 is not None:
+            px4.stop()
     with open(os.path.join(out_dir, "world.json")) as fh:
         wres = json.load(fh)
     truth = dict(np.load(os.path.join(out_dir, "truth.npz")))
@@ -233,7 +276,13 @@ def run_sitl(n_agents: int = 3, duration_s: float = 60.0, *, fail_slot: int | No
     events = sorted((e for i in stats for e in stats[i]["events"]), key=lambda e: e["t"])
     for e in events:
         e["t_rel"] = e["t"] - t0
+    hs_seconds = {i: stats[i]["handshake"].get("seconds") for i in stats}
+    fv = wres.get("failed_vehicle") or {}
     report = {
+        "autopilot": autopilot, "failure": failure, "px4_instances": None if px4 is None else px4.instances,
+        "failed_agent_mode": fv.get("failsafe_mode"), "failed_agent_controlled": fv.get("controlled"),
+        "failed_vehicle": fv or None, "handshake_seconds": hs_seconds,
+        "min_separation": metrics.get("min_sep"),
         "n_agents": n_agents, "duration_s": duration_s, "fail_slot": fail_slot, "fail_at_s": fail_at_s, "seed": seed,
         "radius_rms": metrics["radius_rms"], "spacing_err_deg": metrics["spacing_err_deg"],
         "spacing_tail_max_deg": metrics.get("spacing_tail_max_deg"), "reform_seconds": metrics.get("reform_seconds"),
@@ -283,8 +332,10 @@ def _write_report(r: dict, path: str) -> None:
     b = r["bounds"]
     lines = [f"# SITL: {r['n_agents']} agents, {r['duration_s']:g} s"
              + (f", agent {r['fail_slot']} fails at {r['fail_at_s']:g} s" if r["fail_slot"] is not None else ""),
-             "", "Test vehicles (a PX4-like fixture, not PX4), onboard runtimes in separate processes, the "
-             "simulator's sensor models over sockets. Truth-side metrics as in the circumnavigation study.", "",
+             "", ("Real PX4 SITL (SIH) instances, one per agent" if r["autopilot"] == "px4" else
+                  "Test vehicles (a PX4-like fixture, not PX4)")
+             + ", onboard runtimes in separate processes, the simulator's sensor models over sockets. Truth-side "
+             "metrics as in the circumnavigation study.", "",
              "| metric | value | bound |", "|---|---|---|",
              f"| radius error RMS (m) | {_fmt(r['radius_rms'])} | < {b['radius_rms_lt']} |",
              f"| spacing error, steady mean (deg) | {_fmt(r['spacing_err_deg'], '{:.2f}')} | |",
@@ -293,6 +344,9 @@ def _write_report(r: dict, path: str) -> None:
              f"| re-formation after the failure (s) | {_fmt(r['reform_seconds'], '{:.1f}')} | |",
              f"| step latency p99, worst agent (ms) | {_fmt(r['step_latency_p99_ms'])} | < {b['step_latency_p99_lt_ms']} |",
              f"| wake-up jitter p99, worst agent (ms) | {_fmt(r['jitter_p99_ms'])} | < {b['jitter_p99_lt_ms']} |",
+             f"| failed agent: autopilot mode after the failure | {r['failed_agent_mode']} | |",
+             f"| failed agent: controlled (landed or held, no fall) | {r['failed_agent_controlled']} | true |",
+             f"| minimum separation (m) | {_fmt(r['min_separation'])} | |",
              "", "![sitl](sitl.png)", "", "## Failsafe events", ""]
     for e in r["failsafe_events"]:
         lines.append(f"- t = {e['t_rel']:.2f} s, agent {e['agent']}: **{e['event']}**: {e['reason']}")

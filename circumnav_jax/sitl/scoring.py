@@ -10,7 +10,10 @@ import os
 
 import numpy as np
 
-__all__ = ["spacing_error_deg", "metric_series", "sitl_metrics", "plot_sitl"]
+__all__ = ["spacing_error_deg", "metric_series", "sitl_metrics", "plot_sitl", "failed_vehicle_summary",
+           "UNCONTROLLED_DESCENT_M_S"]
+
+UNCONTROLLED_DESCENT_M_S = 2.0  # faster than this downward is a fall (PX4 lands at MPC_LAND_SPEED = 0.7 m/s)
 
 
 def spacing_error_deg(rel, live):
@@ -122,6 +125,47 @@ def sitl_metrics(truth, rho: float = 3.0, settle_s: float = 15.0, fail_at_s: flo
         fail_at_s=fail_at_s, n_live_final=int(alive[-1].sum()), rows=int(t.size), duration_s=float(t[-1] - t[0]),
         settings=dict(rho=rho, settle_s=settle_s, reform_tol_deg=reform_tol_deg, hold_s=hold_s),
     )
+
+
+def failed_vehicle_summary(track: dict, fail_at_s: float) -> dict:
+    """What the failed vehicle's autopilot did after ``fail_at_s``, from the world's 10 Hz track
+    {"t", "up" (m above its start), "v_up" (m/s), "mode", "armed"} (lists):
+
+    ``mode`` its last mode, ``failsafe_mode`` its first mode after the failure other than
+    OFFBOARD, ``modes_after_failure`` the modes in order, ``alt_at_failure_m``,
+    ``alt_end_m``, ``max_descent_m_s``, ``came_down`` (ended below 0.3 m), and ``controlled``:
+    it never descended faster than UNCONTROLLED_DESCENT_M_S, and it either held (Hold, within
+    0.5 m of its altitude at the failure) or came down in a landing mode (LAND or RTL), disarmed
+    if it touched down. A test vehicle that crashed (sends nothing) has no mode: not controlled."""
+    t = np.asarray(track["t"], float)
+    after = np.flatnonzero(t >= fail_at_s)
+    before = np.flatnonzero(t < fail_at_s)
+    if after.size == 0:
+        return {"mode": None, "controlled": False, "why": "no track after the failure"}
+    up, v_up = np.asarray(track["up"], float), np.asarray(track["v_up"], float)
+    modes_all, armed_all = list(track["mode"]), list(track["armed"])
+    modes = []
+    for i in after:
+        if not modes or modes[-1] != modes_all[i]:
+            modes.append(modes_all[i])
+    z_fail = float(up[before[-1]] if before.size else up[after[0]])
+    z_end = float(up[after[-1]])
+    # the fastest descent over 0.5 s windows (the 10 Hz velocity samples, smoothed)
+    v = v_up[after]
+    k = min(5, v.size)
+    v_smooth = np.convolve(v, np.ones(k) / k, mode="valid") if v.size else v
+    max_descent = float(max(0.0, -v_smooth.min())) if v_smooth.size else 0.0
+    mode, armed = modes_all[after[-1]], bool(armed_all[after[-1]])
+    # the autopilot's failsafe: its first mode after the failure other than OFFBOARD (PX4 shows
+    # OFFBOARD again once disarmed after a failsafe landing: the user's intended mode)
+    failsafe_mode = next((m for m in modes if m not in ("OFFBOARD", None)), None)
+    came_down = z_end < 0.3
+    held = mode == "HOLD" and abs(z_end - z_fail) < 0.5
+    landing = any(m in ("LAND", "RTL") for m in modes)
+    controlled = bool(mode is not None and max_descent < UNCONTROLLED_DESCENT_M_S
+                      and (held or (landing and (not came_down or not armed))))
+    return {"mode": mode, "failsafe_mode": failsafe_mode, "armed": armed, "modes_after_failure": modes, "alt_at_failure_m": z_fail,
+            "alt_end_m": z_end, "max_descent_m_s": max_descent, "came_down": came_down, "controlled": controlled}
 
 
 def plot_sitl(truth, metrics: dict, path_png: str) -> str:

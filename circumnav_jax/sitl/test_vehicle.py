@@ -1,52 +1,62 @@
 """A simulated test vehicle that speaks MAVLink 2 like a PX4 multicopter, for tests and demos.
 
-It is a test fixture and a demo, not an autopilot: it imitates only the behaviour the
-companion link (:mod:`circumnav_onboard.px4`) needs, with a point-mass model
-(:mod:`circumnav_jax.sitl.vehicle_dynamics`). Standard library + numpy + pymavlink +
-:mod:`circumnav_onboard.px4` only; of ``circumnav_jax`` it imports only that model.
+It is a test fixture and a demo, not an autopilot: it imitates the behaviour the companion
+link (:mod:`circumnav_onboard.px4`) meets on a real PX4 (measured on a PX4 SITL SIH build),
+with a point-mass model (:mod:`circumnav_jax.sitl.vehicle_dynamics`) and PX4's commander rules
+(:mod:`circumnav_jax.sitl.vehicle_rules`). Standard library + numpy + pymavlink +
+:mod:`circumnav_onboard.px4` only; of ``circumnav_jax`` it imports only those two modules.
 
 Connection: like a SITL autopilot it sends (``udpout``) to the companion's port, and the
 companion (``Px4Link`` with ``udpin``) replies to the sender's address.
 
 What it sends (from system ``sysid``, component 1): HEARTBEAT at 1 Hz (MAV_TYPE_QUADROTOR,
 MAV_AUTOPILOT_PX4, base_mode MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | SAFETY_ARMED when armed,
-custom_mode = (main << 16) | (sub << 24)); LOCAL_POSITION_NED and ATTITUDE at
+custom_mode = (main << 16) | (sub << 24): POSCTL 3/0, HOLD 4/3, LAND 4/6, OFFBOARD 6/0);
+LOCAL_POSITION_NED (not while the position estimate is invalid, see
+:meth:`~circumnav_jax.sitl.vehicle_rules.Px4Rules.set_estimate_valid`) and ATTITUDE at
 ``telemetry_hz`` each, or at the interval set by MAV_CMD_SET_MESSAGE_INTERVAL; a
 COMMAND_ACK for every COMMAND_LONG / COMMAND_INT addressed to it (target system = sysid,
-target component 1 or 0; others are ignored and counted).
+target component 1 or 0; others are ignored and counted); PARAM_VALUE answers.
 
-Modes and rules:
+Modes and rules (PX4's; the details in :mod:`circumnav_jax.sitl.vehicle_rules`):
 
 - It starts landed (at rest, on the ground z_ned = position_ned[2]), disarmed, in "HOLD"
-  (AUTO/LOITER).
+  (AUTO/LOITER) with ``global_position`` (GPS), else in "POSCTL" (indoors, VIO only).
 - SET_POSITION_TARGET_LOCAL_NED (MAV_FRAME_LOCAL_NED, addressed to it or broadcast, at
   least one of position/velocity/acceleration used, FORCE_SET clear) is stored and its
   arrival time noted in any mode, but only acted on in OFFBOARD. Ignored fields (type_mask
-  bit set) and NaN fields are "not set".
-- Proof of life: setpoints are "streaming" when no gap between arrivals exceeded 0.5 s
-  (>= 2 Hz) for the last second, i.e. the current unbroken stream is >= 1 s old and the
-  last setpoint is <= 0.5 s old.
-- DO_SET_MODE (param1 with MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, param2 main, param3 sub):
-  OFFBOARD (main 6) ACCEPTED only while streaming, else DENIED; AUTO/LOITER (Hold) and
-  AUTO/LAND ACCEPTED any time; other custom modes DENIED (no manual control here);
-  without the custom flag UNSUPPORTED. MAV_CMD_NAV_LAND = AUTO/LAND.
-- OFFBOARD loss: in OFFBOARD, no setpoint for com_of_loss_t -> Hold at the current
-  position, with an entry in ``events``.
-- ARM (MAV_CMD_COMPONENT_ARM_DISARM param1 = 1) is ACCEPTED only in OFFBOARD or HOLD while
-  setpoints are streaming (the rule chosen here: an armed vehicle always has a live
-  offboard controller); otherwise TEMPORARILY_REJECTED (as PX4 answers failed arming
-  checks); while crashed, nothing. DISARM (param1 = 0) is ACCEPTED on the ground, or with
-  param2 = 21196 (force) anywhere; else TEMPORARILY_REJECTED. No automatic disarm on the
-  ground except after LAND.
-- LAND descends at 0.7 m/s holding the horizontal position where it began, and disarms
-  on touching the ground (an event); the mode stays LAND.
+  bit set) and NaN fields are "not set". An ignored (or NaN) yaw means "hold the current
+  yaw": the yaw when the first such setpoint arrives (after a yaw-commanding one, or at
+  first) is latched (``yaw_hold``) and held.
+- Offboard is available while the last setpoint is younger than COM_OF_LOSS_T and the
+  estimates its fields need are valid. Armed in OFFBOARD, losing it runs the COM_OBL_RC_ACT
+  action (0 Position mode "POSCTL", sinking 0.6 m/s without RC; 4 "LAND"; 5 "HOLD", or
+  "LAND" without a global position; others "LAND"); when offboard is available again for
+  0.2 s it returns to OFFBOARD by itself, unless a mode was commanded meanwhile.
+- DO_SET_MODE / MAV_CMD_NAV_LAND / MAV_CMD_COMPONENT_ARM_DISARM: OFFBOARD accepted while
+  disarmed, armed only while offboard is available; Hold only with a global position; Land
+  any time; arming in OFFBOARD (available) or Hold; forced arming checks the same; refusals
+  are TEMPORARILY_REJECTED (never DENIED), without the custom-mode flag UNSUPPORTED.
+- Takeoff: armed on the ground there is no thrust until the setpoint asks to climb, then
+  1 s spool-up and a 3 s ramp of the climb-rate limit (to 1.5 m/s).
+- Auto-disarm: 11 s after arming without takeoff (COM_SPOOLUP_TIME + COM_DISARM_PRFLT),
+  COM_DISARM_LAND (2 s) after a touchdown (in LAND or any mode; the mode stays).
+- LAND descends at 0.7 m/s holding the horizontal position where it began.
+- Parameters: PARAM_SET and PARAM_REQUEST_READ (by name, or by index >= 0) addressed to it
+  (component 1 or 0) are answered with PARAM_VALUE (param_count = the number of known
+  parameters, param_index its index; INT32 values bytewise) for the parameters of
+  :data:`~circumnav_jax.sitl.vehicle_rules.PARAMS`, and PARAM_REQUEST_LIST with all of them;
+  unknown names get no answer; a PARAM_SET of the wrong type gets the unchanged value.
+  The constructor's ``params`` overrides defaults (``com_of_loss_t`` sets COM_OF_LOSS_T).
 - MAV_CMD_SET_MESSAGE_INTERVAL for LOCAL_POSITION_NED / ATTITUDE / HEARTBEAT: param2 > 0
   the interval (us), 0 the default, -1 off; ACCEPTED; for other messages UNSUPPORTED.
   Other commands: UNSUPPORTED.
+- :meth:`TestVehicle.streaming` (>= 2 Hz unbroken for >= 1 s, still live) is informational
+  only; no rule uses it any more.
 
-Physics (:meth:`TestVehicle.physics_step`) and VIO drift: the point-mass model of
+Physics (:meth:`TestVehicle.physics_step`), takeoff and VIO drift: the point-mass model of
 :class:`circumnav_jax.sitl.vehicle_dynamics.PointMassVehicle` (its module docstring), which
-:class:`TestVehicle` extends with the MAVLink side.
+:class:`TestVehicle` extends with the commander rules and the MAVLink side.
 
 ``fail()`` simulates a crash: from then on the vehicle sends nothing, discards its input
 and stops moving.
@@ -60,27 +70,36 @@ Time is injectable: ``service(now)`` takes the time (seconds), defaulting to ``c
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import signal
 import sys
 import time
 from collections import Counter
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
-from circumnav_onboard.px4 import (ARM_FORCE_MAGIC, PX4_AUTO_SUB_LAND, PX4_AUTO_SUB_LOITER,
-                                   PX4_MAIN_MODE_AUTO, PX4_MAIN_MODE_OFFBOARD, drain_messages,
-                                   encode_custom_mode, mavlink, mavutil)
-
-from circumnav_jax.sitl.vehicle_dynamics import GRAVITY, PointMassVehicle
+from circumnav_jax.sitl.vehicle_dynamics import GRAVITY
+from circumnav_jax.sitl.vehicle_rules import Px4Rules
+from circumnav_onboard.px4 import (
+    PX4_AUTO_SUB_LAND,
+    PX4_AUTO_SUB_LOITER,
+    PX4_MAIN_MODE_AUTO,
+    PX4_MAIN_MODE_OFFBOARD,
+    PX4_MAIN_MODE_POSCTL,
+    drain_messages,
+    encode_custom_mode,
+    mavlink,
+    mavutil,
+)
 
 __all__ = ["TestVehicle", "main"]
 
 _MODES = {"HOLD": (PX4_MAIN_MODE_AUTO, PX4_AUTO_SUB_LOITER), "LAND": (PX4_MAIN_MODE_AUTO, PX4_AUTO_SUB_LAND),
-          "OFFBOARD": (PX4_MAIN_MODE_OFFBOARD, 0)}
-STREAM_GAP_S = 0.5  # a gap longer than this breaks the proof-of-life stream
-STREAM_MIN_S = 1.0  # the stream must have lasted this long before OFFBOARD / ARM
+          "OFFBOARD": (PX4_MAIN_MODE_OFFBOARD, 0), "POSCTL": (PX4_MAIN_MODE_POSCTL, 0)}
+STREAM_GAP_S = 0.5  # a gap longer than this breaks the (informational) proof-of-life stream
+STREAM_MIN_S = 1.0  # ... which must have lasted this long
 
 _TM = mavlink  # short alias for the type_mask bits
 _POS_BITS = (_TM.POSITION_TARGET_TYPEMASK_X_IGNORE, _TM.POSITION_TARGET_TYPEMASK_Y_IGNORE,
@@ -96,7 +115,13 @@ def _field(value: float, ignored: bool) -> float:
     return math.nan if ignored or not math.isfinite(value) else value
 
 
-class TestVehicle(PointMassVehicle):
+def _param_id(m) -> str:
+    pid = m.param_id
+    pid = pid.decode("ascii", "replace") if isinstance(pid, (bytes, bytearray)) else str(pid)
+    return pid.rstrip("\x00")
+
+
+class TestVehicle(Px4Rules):
     """A point-mass multicopter speaking MAVLink 2 (see the module docstring).
 
     Args:
@@ -106,10 +131,14 @@ class TestVehicle(PointMassVehicle):
       yaw_ned: its initial heading (rad, NED).
       vio_sigma: std of the reported position's random-walk drift per 0.1 s (m, x and y).
       seed: seed of the drift's numpy Generator.
-      com_of_loss_t: OFFBOARD loss timeout (s) before falling back to Hold.
+      com_of_loss_t: the parameter COM_OF_LOSS_T (s): the setpoint age at which offboard is lost.
       telemetry_hz: default rate of LOCAL_POSITION_NED and of ATTITUDE.
       kv, kp: velocity and position loop gains (1/s); a_max: acceleration limit (m/s^2).
       clock: the clock (s) used when ``now`` is not passed.
+      global_position: a global position (GPS) exists: Hold can run (the initial mode is
+        then "HOLD", else "POSCTL").
+      params: {name: value} overriding the parameter defaults (names of
+        :data:`circumnav_jax.sitl.vehicle_rules.PARAMS`; unknown names raise ValueError).
     """
 
     __test__ = False  # not a pytest test class, despite its name
@@ -118,25 +147,25 @@ class TestVehicle(PointMassVehicle):
                  position_ned=(0.0, 0.0, 0.0), yaw_ned: float = 0.0, vio_sigma: float = 0.0,
                  seed: int = 0, com_of_loss_t: float = 1.0, telemetry_hz: float = 50.0,
                  kv: float = 2.0, kp: float = 1.0, a_max: float = 5.0,
-                 clock: Callable[[], float] = time.monotonic):
+                 clock: Callable[[], float] = time.monotonic, global_position: bool = False,
+                 params: dict | None = None):
         self.sysid = int(sysid)
         self.compid = 1
         self.remote = (str(remote[0]), int(remote[1]))
         self.clock = clock
+        super().__init__(position_ned, yaw_ned, vio_sigma, seed, kv, kp, a_max)
+        self._init_rules(global_position=global_position, params=params, com_of_loss_t=com_of_loss_t)
         self.conn = mavutil.mavlink_connection(f"udpout:{self.remote[0]}:{self.remote[1]}",
                                                source_system=self.sysid, source_component=self.compid)
         self.conn.mav = mavlink.MAVLink(self.conn, srcSystem=self.sysid, srcComponent=self.compid)
         self.conn.mav.robust_parsing = True
         self.conn.WIRE_PROTOCOL_VERSION = "2.0"
         self.conn.first_byte = False
-
-        super().__init__(position_ned, yaw_ned, vio_sigma, seed, kv, kp, a_max)
-        self.com_of_loss_t = float(com_of_loss_t)
         self.default_period = 1.0 / float(telemetry_hz)
         self.setpoints_received = 0
         self.last_setpoint_type_mask: int | None = None
-        self._sp_last_t: float | None = None
         self._sp_stream_start: float | None = None
+        self.params_sent: list[tuple[float, str]] = []  # (t, name) of each PARAM_VALUE
 
         self.acks_sent: list[tuple[float, int, int]] = []  # (t, command, result)
         self.sent: Counter[str] = Counter()
@@ -154,10 +183,8 @@ class TestVehicle(PointMassVehicle):
         return port.fileno() if hasattr(port, "fileno") else int(self.conn.fd)
 
     def close(self) -> None:
-        try:
+        with contextlib.suppress(Exception):
             self.conn.close()
-        except Exception:  # noqa: BLE001
-            pass
 
     def __enter__(self):
         return self
@@ -198,16 +225,15 @@ class TestVehicle(PointMassVehicle):
                 self.ignored["malformed"] += 1
         if self.crashed:
             return
-        if (self.mode == "OFFBOARD" and self._sp_last_t is not None
-                and now - self._sp_last_t > self.com_of_loss_t):
-            self._set_mode("HOLD", now, f"offboard loss: no setpoint for {now - self._sp_last_t:.2f} s "
-                                        f"> COM_OF_LOSS_T {self.com_of_loss_t:g} s, failsafe Hold")
+        self._commander(now)
         for name in ("HEARTBEAT", "LOCAL_POSITION_NED", "ATTITUDE"):
             period = self._period[name]
             if period is None or now < self._next_due[name]:
                 continue
             nxt = self._next_due[name] + period
             self._next_due[name] = nxt if nxt > now else now + period
+            if name == "LOCAL_POSITION_NED" and not self.position_valid:
+                continue
             try:
                 self._send_message(name, now)
                 self.sent[name] += 1
@@ -245,10 +271,36 @@ class TestVehicle(PointMassVehicle):
         except Exception:  # noqa: BLE001
             self.ignored["send_error"] += 1
 
+    def _send_param(self, name, now):
+        try:
+            self.conn.mav.param_value_send(*self.param_value_args(name))
+            self.params_sent.append((now, name))
+        except Exception:  # noqa: BLE001
+            self.ignored["send_error"] += 1
+
+    def _handle_param(self, m, now):
+        mtype = m.get_type()
+        if int(m.target_system) != self.sysid or int(m.target_component) not in (0, self.compid):
+            self.ignored["param_not_for_us"] += 1
+            return
+        if mtype == "PARAM_REQUEST_LIST":
+            names = list(self.params)
+        elif mtype == "PARAM_SET":
+            names = [self.param_set(_param_id(m), float(m.param_value), int(m.param_type), now)]
+        else:
+            names = [self.param_read(_param_id(m), int(m.param_index))]
+        for name in names:
+            if name is None:
+                self.ignored["param_unknown"] += 1
+            else:
+                self._send_param(name, now)
+
     def _handle(self, m, now):
         mtype = m.get_type()
         if mtype == "SET_POSITION_TARGET_LOCAL_NED":
             self._handle_setpoint(m, now)
+        elif mtype in ("PARAM_SET", "PARAM_REQUEST_READ", "PARAM_REQUEST_LIST"):
+            self._handle_param(m, now)
         elif mtype in ("COMMAND_LONG", "COMMAND_INT"):
             if int(m.target_system) != self.sysid or int(m.target_component) not in (0, self.compid):
                 self.ignored["command_not_for_us"] += 1
@@ -274,6 +326,10 @@ class TestVehicle(PointMassVehicle):
             return
         self.sp_pos, self.sp_vel, self.sp_acc = pos, vel, acc
         self.sp_yaw = _field(m.yaw, tm & mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE)
+        if math.isfinite(self.sp_yaw):
+            self.yaw_hold = math.nan
+        elif not math.isfinite(self.yaw_hold):
+            self.yaw_hold = self.yaw  # hold the yaw of this moment
         self.last_setpoint_type_mask = tm
         self.setpoints_received += 1
         if self._sp_last_t is None or now - self._sp_last_t > STREAM_GAP_S:
@@ -281,50 +337,15 @@ class TestVehicle(PointMassVehicle):
         self._sp_last_t = now
 
     def _command(self, m, now) -> int:
+        result = self._rules_command(m, now)
+        if result is not None:
+            return result
         cmd = int(m.command)
         R = mavlink
-        if cmd == R.MAV_CMD_DO_SET_MODE:
-            if not int(m.param1) & R.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-                return R.MAV_RESULT_UNSUPPORTED
-            main, sub = int(round(m.param2)), int(round(m.param3))
-            if main == PX4_MAIN_MODE_OFFBOARD:
-                if not self.streaming(now):
-                    self._event(now, "OFFBOARD denied: no setpoint stream (>= 2 Hz for 1 s)")
-                    return R.MAV_RESULT_DENIED
-                self._set_mode("OFFBOARD", now, "commanded")
-                return R.MAV_RESULT_ACCEPTED
-            if main == PX4_MAIN_MODE_AUTO and sub == PX4_AUTO_SUB_LOITER:
-                self._set_mode("HOLD", now, "commanded")
-                return R.MAV_RESULT_ACCEPTED
-            if main == PX4_MAIN_MODE_AUTO and sub == PX4_AUTO_SUB_LAND:
-                self._set_mode("LAND", now, "commanded")
-                return R.MAV_RESULT_ACCEPTED
-            return R.MAV_RESULT_DENIED
-        if cmd == R.MAV_CMD_NAV_LAND:
-            self._set_mode("LAND", now, "commanded")
-            return R.MAV_RESULT_ACCEPTED
-        if cmd == R.MAV_CMD_COMPONENT_ARM_DISARM:
-            force = int(round(m.param2)) == ARM_FORCE_MAGIC
-            if int(round(m.param1)) == 1:
-                if self.armed:
-                    return R.MAV_RESULT_ACCEPTED
-                if self.mode in ("OFFBOARD", "HOLD") and self.streaming(now):
-                    self.armed = True
-                    self._event(now, f"armed in {self.mode}")
-                    return R.MAV_RESULT_ACCEPTED
-                self._event(now, f"arming rejected in {self.mode} "
-                                 "(needs OFFBOARD/HOLD and a setpoint stream)")
-                return R.MAV_RESULT_TEMPORARILY_REJECTED
-            if self.on_ground or force:
-                if self.armed:
-                    self.armed = False
-                    self._event(now, "disarmed" + (" (forced)" if force else ""))
-                return R.MAV_RESULT_ACCEPTED
-            return R.MAV_RESULT_TEMPORARILY_REJECTED
         if cmd == R.MAV_CMD_SET_MESSAGE_INTERVAL:
             names = {R.MAVLINK_MSG_ID_LOCAL_POSITION_NED: "LOCAL_POSITION_NED",
                      R.MAVLINK_MSG_ID_ATTITUDE: "ATTITUDE", R.MAVLINK_MSG_ID_HEARTBEAT: "HEARTBEAT"}
-            name = names.get(int(round(m.param1)))
+            name = names.get(round(m.param1))
             interval = float(m.param2)
             if name is None or not math.isfinite(interval):
                 return R.MAV_RESULT_UNSUPPORTED
@@ -382,7 +403,7 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         pass
     finally:
-        p, v, yaw = veh.truth
+        p, _, yaw = veh.truth
         print(f"final: mode {veh.mode} armed {veh.armed} pos_ned {np.round(p, 3).tolist()} "
               f"yaw_ned {yaw:.3f}", flush=True)
         veh.close()

@@ -1,15 +1,33 @@
 """The point-mass model of the SITL test vehicle (:class:`circumnav_jax.sitl.test_vehicle.TestVehicle`):
-its state, the flight modes' control law and the physics, without the MAVLink side (which sets
-the mode, arming and the stored setpoint from the companion's messages).
+its state, the flight modes' control law, the takeoff sequence and the physics, without the
+MAVLink side or PX4's commander rules (:mod:`circumnav_jax.sitl.vehicle_rules`), which set the
+mode, arming and the stored setpoint.
 
 Physics (:meth:`PointMassVehicle.physics_step`): a double integrator p' = v, v' = a +
 disturbance. Per axis, in OFFBOARD, with the stored setpoint: a = a_ff (if set) + kv * (v_sp
-(if set, else 0) + kp * (p_sp - p) (if set) - v) when a velocity or a position is set
-(the PX4 cascade: position P loop -> velocity P loop -> acceleration), an axis with
-nothing set brakes (a = -kv v); HOLD holds the position where Hold began; the acceleration
-vector is clipped to a_max. Disarmed on the ground: no motion; the ground (z_ned >=
-ground) stops any descent. Yaw follows a yaw setpoint at rate wrap(yaw_sp - yaw) / 0.3 s,
-clipped to 3 rad/s.
+- v), v_sp = v_set (if set, else 0) + kp * (p_sp - p) (if set), when a velocity or a position
+is set (the PX4 cascade: position P loop -> velocity P loop -> acceleration); an axis with
+nothing set brakes (a = -kv v). The upward velocity setpoint is limited to 1.5 m/s
+(MPC_Z_VEL_MAX_UP), during the takeoff ramp to less (below). HOLD holds the position where
+Hold began; LAND holds that horizontal position and descends at 0.7 m/s; POSCTL (Position
+mode without RC sticks: what PX4's offboard-loss action 0 gives) holds it and descends at
+0.6 m/s (real PX4 lost 1.7 m in 3 s). The acceleration vector is clipped to a_max.
+
+Ground, takeoff, landing (PX4's TakeoffHandling and land detector, simplified): the vehicle
+is ``landed`` until it leaves the ground (z_ned < ground). Landed and armed, it has no thrust
+and does not move (no yaw either) until the setpoint asks to climb: in OFFBOARD a z position
+setpoint more than 0.1 m above the ground or an upward vz. Then COM_SPOOLUP_TIME (1 s) of
+spool-up without motion, then the MPC_TKO_RAMP_T (3 s) ramp during which the upward velocity
+limit rises linearly from 0 to 1.5 m/s, then normal flight. The spool-up and the ramp run on
+the integrated dt (physics time). Touching the ground again (in any mode) makes it landed
+(``touchdown_t``, an event); a climb request then ramps again (the motors already spin: no
+spool-up). Disarmed: landed, no motion; disarmed in the air it falls. The ground stops any
+descent; resting on it there is no sliding.
+
+Yaw follows the yaw setpoint at rate wrap(yaw_sp - yaw) / 0.3 s, clipped to 3 rad/s. In
+OFFBOARD the yaw setpoint is the setpoint's yaw, or, when the setpoint ignores the yaw, the
+latched ``yaw_hold`` (set by the MAVLink side: the yaw when the first yaw-ignoring setpoint
+arrived), so the yaw is held and corrected back. In the other modes the yaw rate is 0.
 
 VIO drift: the reported LOCAL_POSITION_NED x, y = truth + a random walk whose increment
 per 0.1 s has standard deviation vio_sigma (numpy Generator(seed); advanced in
@@ -27,9 +45,13 @@ from circumnav_onboard.px4 import wrap_pi
 __all__ = ["PointMassVehicle"]
 
 LAND_SPEED = 0.7  # m/s
+POSCTL_SINK = 0.6  # m/s: Position mode without RC sticks (measured on PX4 SITL SIH)
+Z_VEL_MAX_UP = 1.5  # m/s, PX4 MPC_Z_VEL_MAX_UP
+CLIMB_REQUEST_M = 0.1  # a z position setpoint this far above the ground asks to take off
 YAW_RATE_MAX = 3.0  # rad/s
 YAW_TAU = 0.3  # s
 GRAVITY = 9.81
+_DYN_DEFAULTS = {"COM_SPOOLUP_TIME": 1.0, "MPC_TKO_RAMP_T": 3.0}
 
 
 class PointMassVehicle:
@@ -42,9 +64,11 @@ class PointMassVehicle:
       seed: seed of the drift's numpy Generator.
       kv, kp: velocity and position loop gains (1/s); a_max: acceleration limit (m/s^2).
 
-    ``mode`` ("HOLD", "LAND" or "OFFBOARD"), ``armed``, ``crashed`` and the stored setpoint
-    (``sp_pos``, ``sp_vel``, ``sp_acc``, ``sp_yaw``; NaN = not set) are set from outside (the
-    MAVLink side); ``_t_last`` is the time stamped on events of a ``physics_step`` without ``now``.
+    ``mode`` ("POSCTL", "HOLD", "LAND" or "OFFBOARD"), ``armed``, ``crashed``, ``yaw_hold`` and
+    the stored setpoint (``sp_pos``, ``sp_vel``, ``sp_acc``, ``sp_yaw``; NaN = not set) are set
+    from outside (the MAVLink side); ``landed``, ``took_off`` (since arming), ``touchdown_t``
+    and ``takeoff_state`` ("idle", "spoolup", "ramp", "flight", "ready") here. ``_t_last`` is
+    the time stamped on events of a ``physics_step`` without ``now``.
     """
 
     def __init__(self, position_ned=(0.0, 0.0, 0.0), yaw_ned: float = 0.0, vio_sigma: float = 0.0,
@@ -60,7 +84,7 @@ class PointMassVehicle:
         self.drift = np.zeros(2)
         self.kv, self.kp, self.a_max = float(kv), float(kp), float(a_max)
 
-        self.mode = "HOLD"
+        self.mode = "POSCTL"
         self.armed = False
         self.crashed = False
         self.hold_pos = self.p.copy()
@@ -70,10 +94,22 @@ class PointMassVehicle:
         self.sp_vel = np.full(3, np.nan)
         self.sp_acc = np.full(3, np.nan)
         self.sp_yaw = math.nan
+        self.yaw_hold = math.nan  # the latched yaw of yaw-ignoring setpoints
+        # ground and takeoff
+        self.landed = True
+        self.took_off = False  # left the ground since arming
+        self.touchdown_t: float | None = None
+        self.takeoff_state = "idle"
+        self._takeoff_elapsed = 0.0  # physics seconds in the current spool-up / ramp
         self._t_last = 0.0
 
     def _event(self, t, text):
         self.events.append((float(t), text))
+
+    def _param(self, name: str) -> float:
+        """A PX4 parameter the model uses (COM_SPOOLUP_TIME, MPC_TKO_RAMP_T); the MAVLink side
+        overrides this with its parameter table."""
+        return _DYN_DEFAULTS[name]
 
     @property
     def truth(self) -> tuple[np.ndarray, np.ndarray, float]:
@@ -88,12 +124,53 @@ class PointMassVehicle:
         if mode != self.mode:
             self._event(now, f"mode {self.mode} -> {mode}" + (f" ({why})" if why else ""))
         self.mode = mode
-        if mode in ("HOLD", "LAND"):
+        if mode in ("HOLD", "LAND", "POSCTL"):
             self.hold_pos = self.p.copy()
+
+    def _set_armed(self, armed: bool) -> None:
+        """Arm or disarm (the takeoff sequence restarts from "idle")."""
+        self.armed = bool(armed)
+        self.took_off = False
+        self.touchdown_t = None
+        self.takeoff_state = "idle" if self.landed else "flight"
+        self._takeoff_elapsed = 0.0
+
+    # -- takeoff -----------------------------------------------------------------------------
+    def climb_requested(self) -> bool:
+        """True if the current mode's setpoint asks to leave the ground (OFFBOARD only)."""
+        if self.mode != "OFFBOARD":
+            return False
+        z, vz = self.sp_pos[2], self.sp_vel[2]
+        return ((math.isfinite(z) and z < self.ground_z - CLIMB_REQUEST_M)
+                or (math.isfinite(vz) and vz < 0.0))
+
+    def _update_takeoff(self, dt: float, now: float) -> None:
+        st = self.takeoff_state
+        if st in ("idle", "ready") and self.landed and self.climb_requested():
+            self.takeoff_state = "spoolup" if st == "idle" else "ramp"
+            self._takeoff_elapsed = 0.0
+            self._event(now, "takeoff requested: " + ("spool-up" if st == "idle" else "ramp"))
+            return  # the sequence starts with the next step
+        if st == "spoolup":
+            self._takeoff_elapsed += dt
+            if self._takeoff_elapsed >= self._param("COM_SPOOLUP_TIME") - 1e-9:
+                self.takeoff_state, self._takeoff_elapsed = "ramp", 0.0
+        elif st == "ramp":
+            self._takeoff_elapsed += dt
+            if self._takeoff_elapsed >= self._param("MPC_TKO_RAMP_T") - 1e-9:
+                self.takeoff_state = "flight"
+
+    def _vz_up_limit(self) -> float:
+        """The upward velocity limit (m/s) now: ramped during the takeoff ramp."""
+        if self.takeoff_state == "ramp":
+            ramp = self._param("MPC_TKO_RAMP_T")
+            return Z_VEL_MAX_UP * (min(1.0, self._takeoff_elapsed / ramp) if ramp > 0 else 1.0)
+        return Z_VEL_MAX_UP
 
     # -- physics -----------------------------------------------------------------------------
     def _control(self) -> tuple[np.ndarray, float]:
         """(commanded acceleration NED, yaw setpoint or NaN) for the current mode."""
+        up = self._vz_up_limit()
         if self.mode == "OFFBOARD":
             a = np.zeros(3)
             for i in range(3):
@@ -101,18 +178,22 @@ class PointMassVehicle:
                 has_p, has_v, has_a = math.isfinite(pos), math.isfinite(vel), math.isfinite(acc)
                 if has_p or has_v:
                     v_sp = (vel if has_v else 0.0) + (self.kp * (pos - self.p[i]) if has_p else 0.0)
+                    if i == 2:
+                        v_sp = max(v_sp, -up)
                     a[i] = (acc if has_a else 0.0) + self.kv * (v_sp - self.v[i])
                 elif has_a:
                     a[i] = acc
                 else:
                     a[i] = -self.kv * self.v[i]
-            return a, self.sp_yaw
+            return a, (self.sp_yaw if math.isfinite(self.sp_yaw) else self.yaw_hold)
+        a = self.kv * (self.kp * (self.hold_pos - self.p) - self.v)
         if self.mode == "LAND":
-            a = self.kv * (self.kp * (self.hold_pos - self.p) - self.v)
             a[2] = self.kv * (LAND_SPEED - self.v[2])
-            return a, math.nan
-        # HOLD
-        return self.kv * (self.kp * (self.hold_pos - self.p) - self.v), math.nan
+        elif self.mode == "POSCTL":
+            a[2] = self.kv * (POSCTL_SINK - self.v[2])
+        else:  # HOLD
+            a[2] = self.kv * (max(self.kp * (self.hold_pos[2] - self.p[2]), -up) - self.v[2])
+        return a, math.nan
 
     def physics_step(self, dt: float, disturbance_ned=(0.0, 0.0, 0.0), now: float | None = None) -> None:
         """Advance the model by dt seconds (see the module docstring)."""
@@ -129,11 +210,16 @@ class PointMassVehicle:
             self.a_cmd[:] = 0.0
             self.yaw_rate = 0.0
             if self.on_ground:
-                self.v[:] = 0.0
-                self.p[2] = self.ground_z
+                self._rest(now)
                 return
             a = np.array([0.0, 0.0, GRAVITY]) + d  # disarmed in the air: falls
         else:
+            self._update_takeoff(dt, now)
+            if self.landed and self.takeoff_state not in ("ramp", "flight"):
+                self.a_cmd[:] = 0.0  # on the ground without thrust: nothing moves
+                self.yaw_rate = 0.0
+                self._rest(now)
+                return
             a_cmd, yaw_sp = self._control()
             n = float(np.linalg.norm(a_cmd))
             if n > self.a_max:
@@ -147,16 +233,26 @@ class PointMassVehicle:
             self.yaw = float(wrap_pi(self.yaw + self.yaw_rate * dt))
             a = a_cmd + d
             if self.on_ground and a[2] >= 0.0:  # resting on the ground: no sliding, no sinking
-                self._touch_down(now)
+                self._rest(now)
                 return
         self.v += a * dt
         self.p += self.v * dt
         if self.p[2] >= self.ground_z:
-            self._touch_down(now)
+            self._rest(now)
+        elif self.landed and not self.on_ground:
+            self.landed = False
+            if self.armed:
+                self.took_off = True
+            self._event(now, "left the ground")
 
-    def _touch_down(self, now):
+    def _rest(self, now):
+        """On the ground: stopped; a touchdown if it was flying."""
         self.p[2] = self.ground_z
         self.v[:] = 0.0
-        if self.armed and self.mode == "LAND":
-            self.armed = False
-            self._event(now, "landed: disarmed")
+        if not self.landed:
+            self.landed = True
+            self.touchdown_t = now
+            if self.armed:
+                self.takeoff_state = "ready"
+                self._takeoff_elapsed = 0.0
+            self._event(now, f"touchdown in {self.mode}" + ("" if self.armed else " (disarmed)"))

@@ -67,6 +67,7 @@ from circumnav_jax.sitl.scoring import plot_sitl, sitl_metrics
 from circumnav_jax.sitl.world_models import (
     SIM_DT,
     TargetWalker,
+    _Rows,
     _tuples,
     enu_to_ned_yaw,
     initial_poses,
@@ -91,39 +92,18 @@ def _import_onboard():
     return feed
 
 
-def _default_vehicle_factory():
+def _default_vehicle_factory(autopilot: str = "test"):
     _import_onboard()
+    if autopilot == "px4":
+        from circumnav_jax.sitl.px4_vehicle import Px4Vehicle
+
+        return Px4Vehicle
     from circumnav_jax.sitl.test_vehicle import TestVehicle
 
     return TestVehicle
 
 
 # ---- the world ---------------------------------------------------------------------------
-
-class _Rows:
-    """Append-only columns in preallocated arrays (doubling when full): a snapshot is a slice
-    copy, cheap enough to take inside the real-time loop."""
-
-    def __init__(self, spec: dict, capacity: int = 1024):
-        self.spec = spec
-        self.n = 0
-        self.cols = {k: np.zeros((max(int(capacity), 1),) + shape, dtype) for k, (shape, dtype) in spec.items()}
-
-    def __len__(self):
-        return self.n
-
-    def append(self, **values):
-        if self.n == len(self.cols["t"]):
-            self.cols = {k: np.concatenate([c, np.zeros_like(c)]) for k, c in self.cols.items()}
-        for k, c in self.cols.items():
-            c[self.n] = values[k]
-        self.n += 1
-
-    def snapshot(self, n_rows=None) -> dict:
-        m = self.n if n_rows is None else min(int(n_rows), self.n)
-        cols = self.cols  # the columns of this moment (a concurrent doubling replaces the dict)
-        return {k: c[:m].copy() for k, c in cols.items()}
-
 
 class World:
     """The SITL world for a validated config (:func:`~circumnav_jax.sitl.config.validate_config`).
@@ -133,7 +113,7 @@ class World:
         self.cfg = cfg
         feed = _import_onboard()
         from circumnav_onboard.udp import udp_socket
-        factory = vehicle_factory or _default_vehicle_factory()
+        factory = vehicle_factory or _default_vehicle_factory(cfg["autopilot"])
         n = self.n = cfg["n_agents"]
         self.t0 = cfg["t0"]
         self.k_end = int(round(cfg["duration_s"] / DT))
@@ -154,11 +134,12 @@ class World:
         host = cfg["host"]
         self.vehicles = []
         vkw = dict(cfg["vehicle"])
-        vkw.setdefault("vio_sigma", self.noise["vio_sigma"])  # the same model: a random walk, this std per 0.1 s
+        if cfg["autopilot"] == "test":
+            vkw.setdefault("vio_sigma", self.noise["vio_sigma"])  # the same model: a random walk, this std per 0.1 s
         try:
             for i in range(n):
                 self.vehicles.append(factory(
-                    i + 1, (host, cfg["mav_ports"][i]),
+                    cfg["sysids"][i], (host, cfg["mav_ports"][i]),
                     position_ned=(float(pos[i, 1]), float(pos[i, 0]), -cfg["altitude_m"]),
                     yaw_ned=float(enu_to_ned_yaw(yaw[i])), seed=int(r_veh.integers(2 ** 31)),
                     clock=time.monotonic, **vkw))
@@ -176,6 +157,7 @@ class World:
                                target_vel=((2,), float)), capacity=min(self.k_end // LOG_EVERY + 2, 1 << 14))
         self.events = []  # (tau, agent, text): mode/arming changes seen by the world, the failure
         self._last_mode = [None] * n
+        self.track = [dict(t=[], up=[], v_up=[], mode=[], armed=[]) for _ in range(n)]  # 10 Hz, every vehicle
         self.counts = dict(ticks=0, ranges_sent=0, outliers=0, detections_sent=0,
                            detections_visible=0, overruns=0, skipped_ticks=0, truth_rows=0, flushes=0)
         self.late = array.array("d")  # seconds each tick started after its deadline
@@ -225,7 +207,8 @@ class World:
         self._track_modes(tau)
         fs = self.cfg["fail_slot"]
         if fs is not None and self.failed_at is None and tau >= self.cfg["fail_at_s"] - 1e-9:
-            self.vehicles[fs].fail()
+            if self.cfg["failure"] == "crash" or self.cfg["autopilot"] == "px4":
+                self.vehicles[fs].fail()  # a test vehicle stops; PX4 only notes it (its runtime is killed)
             self.alive[fs] = False
             self.failed_at = tau
             self.events.append((tau, fs, "failed (world: fail())"))
@@ -263,12 +246,21 @@ class World:
         if k >= 0 and k % LOG_EVERY == 0 and k <= self.k_end:
             self.rows.append(t=tau, wall=time.time(), pos=pos, vel=vel, yaw=yaw, alive=self.alive,
                              target=self.target.p, target_vel=self.target.v)
+            alt0 = self.cfg["altitude_m"]
+            for i, v in enumerate(self.vehicles):
+                p, u, _ = v.truth
+                tr = self.track[i]
+                tr["t"].append(tau)
+                tr["up"].append(float(-p[2] - alt0))
+                tr["v_up"].append(float(-u[2]))
+                tr["mode"].append(getattr(v, "mode", None))
+                tr["armed"].append(bool(getattr(v, "armed", False)))
             self.counts["truth_rows"] += 1
         # physics over the next period(s)
         h = DT * steps
         w = self.rng_acc.standard_normal((n, 2)) * (self.noise["accel_sigma"] * math.sqrt(SIM_DT / h))
         for i, v in enumerate(self.vehicles):
-            if self.alive[i]:
+            if self.alive[i] or self.cfg["failure"] == "runtime":  # a vehicle whose runtime died flies on
                 v.physics_step(h, disturbance_ned=(float(w[i, 1]), float(w[i, 0]), 0.0))
         self.target.step(tau, h, self.rng_tgt.standard_normal(2))
         self.counts["ticks"] += 1
@@ -325,7 +317,8 @@ class World:
         backlog = self.cfg["max_backlog_s"]
         cpu0, mono0 = time.process_time(), time.monotonic()
         stopped = False
-        while k <= self.k_end:
+        k_last = self.k_end + int(round(self.cfg["linger_s"] / DT))  # after k_end: vehicles only, no truth rows
+        while k <= k_last:
             if stop.is_set():
                 stopped = True
                 break
@@ -386,8 +379,15 @@ class World:
                 vehicle_events.append(dict(agent=i, t=float(t), t_rel=float(t - self.mono_t0), text=str(text)))
         vehicle_events.sort(key=lambda e: e["t"])
         sent_errors = sum(s.send_errors for s in self.senders)
+        failed = None
+        if fail_at is not None:
+            from circumnav_jax.sitl.scoring import failed_vehicle_summary
+
+            failed = dict(failed_vehicle_summary(self.track[cfg["fail_slot"]], fail_at), agent=cfg["fail_slot"])
         summary = dict(
-            metrics=metrics,
+            metrics=metrics, autopilot=cfg["autopilot"], failed_vehicle=failed,
+            final_modes=[dict(mode=getattr(v, "mode", None), armed=bool(getattr(v, "armed", False)))
+                         for v in self.vehicles],
             counts=dict(self.counts, send_errors=int(sent_errors),
                         link_samples={f"{i}-{j}": c for (i, j), c in zip(self.links, self.link_samples)}),
             timing=self.timing(),
@@ -424,18 +424,12 @@ def run_world(config: dict, stop: threading.Event | None = None, *, vehicle_fact
     """Run the SITL world until t0 + duration_s (or ``stop`` is set); write out_dir/truth.npz,
     world.json and world.png; return the world.json content (metrics, counts, timing, events).
 
-    Config keys (JSON; "_"-prefixed keys are comments):
-      required: n_agents (>= 2), t0 (absolute time.time() of the formation start), duration_s,
-        mav_ports (vehicle i, sysid i + 1, sends MAVLink to host:mav_ports[i]), feed_ports
-        (agent i's sensor packets go to host:feed_ports[i]), out_dir;
-      optional: fail_slot (int or null), fail_at_s (s after t0; required with fail_slot), seed,
-        noise {NoiseParams fields}, stereo {StereoParams fields, fov in rad}, path {waypoints,
-        speed, jitter, kp, kv}, occluders {circles [[cx, cy, r]], boxes [[cx, cy, hl, hw, ang]]},
-        init_radius (3 m), altitude_m (0: the vehicles' NED z = -altitude_m), host (127.0.0.1),
-        vehicle {extra TestVehicle arguments: vio_sigma (default noise.vio_sigma: the vehicle's
-        reported position drifts as a random walk of this std per 0.1 s, the simulator's VIO
-        displacement noise), com_of_loss_t, telemetry_hz, kv, kp, a_max}, metrics {rho, settle_s, reform_tol_deg, hold_s}, flush_every_s (10),
-        max_backlog_s (0.25), plot (true).
+    Config keys (JSON; "_"-prefixed keys are comments): :mod:`circumnav_jax.sitl.config`
+    (REQUIRED_KEYS, OPTIONAL_KEYS, their defaults and checks). ``autopilot`` "px4": the
+    vehicles are :class:`circumnav_jax.sitl.px4_vehicle.Px4Vehicle` (mav_ports are the PX4s'
+    SIH display ports, sysids their system ids); ``failure`` "runtime": the failed vehicle
+    flies on under its autopilot's failsafe (only its sensors stop), scored in
+    ``failed_vehicle``; ``linger_s``: vehicles served that long after the end (no truth rows).
     ``vehicle_factory``: a stand-in for TestVehicle (tests)."""
     cfg = validate_config(config)
     world = World(cfg, vehicle_factory)

@@ -149,3 +149,28 @@ def stereo_detection(p_i, yaw_i, p_0, nz, stereo: dict, circles, boxes):
     q = rel + (stereo["sigma0"] + stereo["k_range"] * float(rel @ rel)) * np.asarray(nz, float)
     r = (stereo["sigma0"] + stereo["k_range"] * float(q @ q)) ** 2
     return True, q, np.array([r, 0.0, r])
+
+
+class _Rows:
+    """Append-only columns in preallocated arrays (doubling when full): a snapshot is a slice
+    copy, cheap enough to take inside the real-time loop."""
+
+    def __init__(self, spec: dict, capacity: int = 1024):
+        self.spec = spec
+        self.n = 0
+        self.cols = {k: np.zeros((max(int(capacity), 1),) + shape, dtype) for k, (shape, dtype) in spec.items()}
+
+    def __len__(self):
+        return self.n
+
+    def append(self, **values):
+        if self.n == len(self.cols["t"]):
+            self.cols = {k: np.concatenate([c, np.zeros_like(c)]) for k, c in self.cols.items()}
+        for k, c in self.cols.items():
+            c[self.n] = values[k]
+        self.n += 1
+
+    def snapshot(self, n_rows=None) -> dict:
+        m = self.n if n_rows is None else min(int(n_rows), self.n)
+        cols = self.cols  # the columns of this moment (a concurrent doubling replaces the dict)
+        return {k: c[:m].copy() for k, c in cols.items()}

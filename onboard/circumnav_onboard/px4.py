@@ -33,7 +33,7 @@ Setpoint type_mask. A set bit means "ignore this field"; the masks used here
 
 - x, y (north, east): velocity (vx, vy) plus acceleration feed-forward (afx, afy), never
   position. (The formation controller outputs an acceleration u over its 0.1 s period;
-  the runtime sends v_sp = v_now + u dt with a_ff = u. This module sends what it is given.)
+  the runtime sends v_sp = v_sp,prev + u dt (integrated) with a_ff = u. This module sends what it is given.)
 - z: a position setpoint when ``z_enu`` is given (``TYPE_MASK_VEL_ACC_XY_POS_Z``), else
   a vertical velocity vz (``TYPE_MASK_VEL_ACC_XY_VEL_Z``); afz is always ignored.
 - yaw: the yaw angle when ``psi_enu`` is given, else ignored (``TYPE_MASK_YAW_IGNORE``
@@ -55,13 +55,19 @@ position loop feeds the z velocity loop while x, y track the velocity setpoint w
 acceleration as feed-forward. So no fallback (velocity-only with an altitude P term in
 the caller) is needed; it remains available: leave ``z_enu`` None and pass vz in v_enu.
 
-Offboard entry (:class:`OffboardHandshake`). PX4 (docs "Offboard Mode", v1.14) only
-switches to OFFBOARD after a setpoint stream of >= 2 Hz has been received for more than
-a second, and leaves it (failsafe after COM_OF_LOSS_T) when the stream stops. The
-caller therefore streams setpoints at its loop rate all the time; the handshake waits
-stream_s (1.5 s by default: a margin over PX4's 1 s), requests OFFBOARD until the
-HEARTBEAT shows it, then arms until COMMAND_ACK ACCEPTED and the armed flag in the
-HEARTBEAT.
+Offboard entry (:class:`OffboardHandshake`), as measured on PX4 main (SITL SIH): the
+parameters the runtime relies on are set and confirmed first (:mod:`.px4_params`); OFFBOARD
+is available while the last setpoint is younger than COM_OF_LOSS_T and the estimate the
+setpoint's fields need is valid (a z position field needs a valid horizontal position too);
+DO_SET_MODE OFFBOARD while disarmed is ACCEPTED even without setpoints, and a refused mode
+or arming request gets TEMPORARILY_REJECTED (retried), never DENIED. The caller streams
+setpoints at its loop rate; the handshake waits stream_s (1.5 s), requests OFFBOARD until
+the HEARTBEAT shows it, arms (never forced: PX4 keeps its pre-arm checks for MAVLink arming
+even with 21196) until the ACK and the armed flag, then waits for the takeoff (no thrust
+until the setpoint climbs, 1 s spool-up, 3 s ramp). Leaving OFFBOARD (:class:`ModeExit`):
+Hold, and Land if Hold is refused (no global position); the caller stops streaming only
+once the vehicle is out of OFFBOARD, and never streams again after an offboard loss (PX4
+would re-enter OFFBOARD by itself).
 
 Robustness: :meth:`Px4Link.poll` never raises on malformed or unexpected input; what it
 ignores is counted in ``link.dropped`` (by reason: bad_data, truncated, empty,
@@ -77,8 +83,9 @@ to the link's ``clock()`` (``time.monotonic`` unless given), so tests are determ
 The code lives in these modules, all re-exported here (``circumnav_onboard.px4.<name>``
 keeps working): :mod:`.mavlink_io` (pymavlink in MAVLink 2, :func:`drain_messages`),
 :mod:`.px4_modes` (custom modes, constants), :mod:`.px4_frames` (ENU/NED),
-:mod:`.px4_setpoint` (type masks), :mod:`.px4_link` (:class:`Px4Link`, :class:`Telemetry`)
-and :mod:`.px4_handshake` (:class:`OffboardHandshake`).
+:mod:`.px4_setpoint` (type masks), :mod:`.px4_link` (:class:`Px4Link`, :class:`Telemetry`),
+:mod:`.px4_params` (the parameters set, :class:`ParamSetter`) and :mod:`.px4_handshake`
+(:class:`OffboardHandshake`, :class:`ModeExit`).
 """
 
 from __future__ import annotations
@@ -95,7 +102,8 @@ import numpy as np  # noqa: F401
 
 from .mavlink_io import _reset_parser, drain_messages, mavlink, mavutil  # noqa: F401
 from .px4_frames import _quat_to_dcm, enu_to_ned, ned_to_enu, wrap_pi, yaw_enu_to_ned, yaw_ned_to_enu  # noqa: F401
-from .px4_handshake import _BAD_ACK, OffboardHandshake  # noqa: F401
+from .px4_handshake import _BAD_ACK, ModeExit, OffboardHandshake  # noqa: F401
+from .px4_params import PARAM_REASONS, REQUIRED_PARAMS, ParamSetter, decode_param, encode_param  # noqa: F401
 from .px4_link import _F32_MAX, Px4Link, Telemetry, _finite_f32, _nan3  # noqa: F401
 from .px4_modes import (_AUTO_NAMES, _MAIN_NAMES, ARM_FORCE_MAGIC, PX4_AUTO_SUB_LAND,  # noqa: F401
                         PX4_AUTO_SUB_LOITER, PX4_AUTO_SUB_MISSION, PX4_AUTO_SUB_READY, PX4_AUTO_SUB_RTL,
@@ -116,5 +124,6 @@ __all__ = [
     "PX4_AUTO_SUB_RTL", "PX4_AUTO_SUB_LAND",
     "TYPE_MASK_VEL_ACC_XY_POS_Z", "TYPE_MASK_VEL_ACC_XY_VEL_Z", "TYPE_MASK_VEL_XY_POS_Z_NO_ACC",
     "TYPE_MASK_VEL_XY_VEL_Z_NO_ACC", "TYPE_MASK_YAW_IGNORE", "type_mask_for",
-    "ARM_FORCE_MAGIC", "STREAM_GAP_S", "Telemetry", "Px4Link", "OffboardHandshake", "drain_messages",
+    "ARM_FORCE_MAGIC", "STREAM_GAP_S", "Telemetry", "Px4Link", "OffboardHandshake", "ModeExit", "drain_messages",
+    "REQUIRED_PARAMS", "PARAM_REASONS", "ParamSetter", "encode_param", "decode_param",
 ]

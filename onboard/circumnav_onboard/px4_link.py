@@ -18,6 +18,7 @@ from .mavlink_io import drain_messages, mavlink, mavutil
 from .px4_frames import _quat_to_dcm, ned_to_enu, yaw_enu_to_ned, yaw_ned_to_enu
 from .px4_modes import (ARM_FORCE_MAGIC, PX4_AUTO_SUB_LAND, PX4_AUTO_SUB_LOITER, PX4_MAIN_MODE_AUTO,
                         STREAM_GAP_S, decode_custom_mode, mode_name)
+from .px4_params import decode_param, encode_param
 from .px4_setpoint import type_mask_for
 
 __all__ = ["Telemetry", "Px4Link"]
@@ -89,6 +90,7 @@ class Px4Link:
         self.armed = False
         self.t_heartbeat = -math.inf
         self.acks: dict[int, tuple[int, float]] = {}  # command id -> (result, receive time)
+        self.params: dict[str, tuple[object, int, float]] = {}  # name -> (value, MAVLink type, receive time)
         self.ack_log: deque[tuple[float, int, int]] = deque(maxlen=256)  # (t, command, result)
         self.received: Counter[str] = Counter()  # accepted messages by type
         self.ignored: Counter[str] = Counter()  # well-formed but unused, by type
@@ -213,6 +215,11 @@ class Px4Link:
             self.telemetry.yaw_rate = -r  # clockwise about down -> counter-clockwise about up
             self.telemetry.t_att = now
             self.telemetry.time_boot_ms_att = int(m.time_boot_ms)
+        elif mtype == "PARAM_VALUE":
+            name = m.param_id.decode("ascii", "replace") if isinstance(m.param_id, bytes) else str(m.param_id)
+            name = name.rstrip("\x00")
+            ptype = int(m.param_type)
+            self.params[name] = (decode_param(m.param_value, ptype), ptype, now)
         elif mtype == "COMMAND_ACK":
             ts, tc = int(getattr(m, "target_system", 0)), int(getattr(m, "target_component", 0))
             if ts not in (0, self.sysid) or tc not in (0, self.compid):
@@ -284,6 +291,15 @@ class Px4Link:
         if ok:
             self.commands_sent[int(command)] += 1
         return ok
+
+    def set_param(self, name: str, value, ptype: int, now: float | None = None) -> bool:
+        """PARAM_SET of one parameter (INT32 values encoded bytewise, as PX4 expects); PX4
+        answers with PARAM_VALUE, which lands in ``params``."""
+        if len(name) > 16:
+            self.refused_bad_input += 1
+            return False
+        return self._send(self.conn.mav.param_set_send, self.target_system, self.target_component,
+                          name.encode("ascii"), encode_param(value, ptype), int(ptype))
 
     def request_message_intervals(self, rate_hz: float = 50.0, now: float | None = None,
                                   messages=(mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,

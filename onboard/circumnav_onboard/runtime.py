@@ -7,9 +7,11 @@ Start-up, in order: load the artifacts (sha256 and x64 checks), compile them ahe
 and warm them up; only then open the links, print ``READY`` and take the start time t0
 (config ``t0``, else a ``START <t0>`` line on stdin: every agent of the swarm gets the same
 t0, so the tick numbers k = (t - t0) / dt agree; clocks must be synchronised). From
-t0 - ``preflight_s`` it streams hold setpoints and runs PX4's offboard handshake
-(:class:`.px4.OffboardHandshake`: >= 1 s of setpoints, DO_SET_MODE OFFBOARD, the mode
-confirmed from HEARTBEAT, ARM with its COMMAND_ACK); at t0 the agent state is initialised
+t0 - ``preflight_s`` (10 s) it streams hold setpoints and runs PX4's offboard handshake
+(:class:`.px4.OffboardHandshake`: the PX4 parameters it relies on set and confirmed, >= 1.5 s
+of setpoints, DO_SET_MODE OFFBOARD, the mode confirmed from HEARTBEAT, ARM with its
+COMMAND_ACK, the takeoff to ``altitude_m``); the formation's commands are flown only once
+it is "active". At t0 the agent state is initialised
 (surveyed launch positions give the relative filters' first guesses) and the formation runs.
 
 One period (dt = 0.1 s) on absolute deadlines t_k = t0 + k dt:
@@ -22,7 +24,8 @@ One period (dt = 0.1 s) on absolute deadlines t_k = t0 + k dt:
 3. collect the neighbours' messages of tick k until all live neighbours have spoken or
    ``collect_s`` has passed (a later one counts as lost, as a lost packet in the simulator);
 4. update (:func:`update`): filters, liveness, oscillator, formation and yaw control; the
-   acceleration u becomes the setpoint v_sp = v + u dt with feed-forward a = u and the yaw
+   acceleration u becomes the setpoint v_sp = v_sp,prev + u dt (integrated, within 1 m/s of the
+   measured velocity) with feed-forward a = u and the yaw
    psi + u_psi (:meth:`.px4.Px4Link.send_setpoint`, ENU -> NED at that edge only);
 5. sleep (in select on the sockets) until t_{k+1}; a period whose work ends after its
    successor's deadline is an overrun and the missed deadlines are skipped.
@@ -43,12 +46,22 @@ Failsafes (each logged to the flight log and ``events`` with a reason, on entry 
 * ``non_finite``: a step output (command, phase, DKF) not finite -> nothing derived from it is
   sent, the step is discarded (the previous state kept) and a hold setpoint goes out;
 * ``persistent_fault``: any of these for ``persist_s`` without a break -> request Hold
-  (AUTO.LOITER) from PX4 and stop streaming setpoints;
-* ``offboard_lost``: PX4 left OFFBOARD (e.g. its offboard-loss failsafe, or the pilot) ->
-  logged; the runtime never re-engages by itself;
+  (AUTO.LOITER) from PX4, Land if Hold is refused (:class:`.px4.ModeExit`: PX4 refuses Hold
+  without a global position); hold setpoints keep streaming until the HEARTBEAT shows the
+  new mode, then the stream stops;
+* ``offboard_lost``: PX4 left OFFBOARD or disarmed (its offboard-loss failsafe, a pilot,
+  its disarm after landing) -> logged, and the setpoint stream stops for good: PX4 would
+  re-enter OFFBOARD by itself within 0.2 s of setpoints coming back, so streaming on would be
+  a silent re-engagement;
+* ``handshake_failed``: parameters not confirmed, OFFBOARD or arming refused, auto-disarm
+  before takeoff, timeout -> the stream stops;
+* a position older than 3 periods also changes the setpoint: velocity-only (vz = 0, no z
+  position field), since a z position field makes PX4 require a valid horizontal position;
 * ``neighbour_lost`` / ``neighbour_back``: the link's timeout (the step's own liveness
   re-derives N and G from the same silence);
-* SIGINT/SIGTERM -> request Hold, write the statistics, close the log: a clean stop.
+* SIGINT/SIGTERM -> a vehicle still flown by the runtime is sent to Hold (Land if refused);
+  one in PX4's own failsafe is left alone; write the statistics, close the log: a clean stop.
+* ``vehicle_mode``: every change of PX4's mode or armed flag seen in its HEARTBEAT.
 
 No exception escapes a step: a failure inside a tick is logged as ``tick_error`` and
 treated as a non-finite output.
@@ -81,6 +94,9 @@ from .artifacts import Artifacts, load_artifacts
 from .runtime_config import FAULT_HOOKS, FailsafeConfig, RuntimeConfig  # noqa: F401
 
 __all__ = ["FailsafeConfig", "RuntimeConfig", "AgentCore", "Command", "Runtime", "link_schema", "main"]
+
+
+V_REF_MAX_DEV = 1.0  # m/s: the velocity setpoint stays this close to the measured velocity
 
 
 def _pct(xs, q):
@@ -150,8 +166,12 @@ class Runtime:
             u = cfg.uwb_serial
             self.uwb = SerialRangeSource(u["port"], u["module_id"], u["agents"], u.get("baudrate", DEFAULT_BAUDRATE))
         self.px4_mod = px4_mod
-        self.px4 = px4_mod.Px4Link(cfg.mavlink, sysid=cfg.agent_id + 1, target_system=cfg.agent_id + 1, clock=clock)
-        self.handshake = px4_mod.OffboardHandshake(self.px4)
+        sysid = cfg.agent_id + 1 if cfg.vehicle_sysid is None else int(cfg.vehicle_sysid)
+        self.px4 = px4_mod.Px4Link(cfg.mavlink, sysid=sysid, target_system=sysid, clock=clock)
+        self.handshake = px4_mod.OffboardHandshake(self.px4, params=None if cfg.px4_params else {},
+                                                   takeoff_alt_m=cfg.altitude_m)
+        self.mode_exit = px4_mod.ModeExit(self.px4)
+        self.streaming = True  # False once the runtime has handed the vehicle to PX4 for good
         self.stop_reason = None
         self.latency_ms: list[float] = []
         self.log_ms: list[float] = []
@@ -159,10 +179,11 @@ class Runtime:
         self.jitter_ms: list[float] = []
         self.overruns = 0
         self.ticks = 0
-        self.holding = False
         self.live_prev: set[int] = set()
         self.heard: set[int] = set()
         self._hb_mode_prev = None
+        self._exit_logged = 0
+        self._v_ref = None  # the integrated velocity setpoint (ENU, m/s) while in formation
 
     # -- io ----------------------------------------------------------------------------------
     def _drain(self, now, tick):
@@ -223,26 +244,67 @@ class Runtime:
         w = self.cfg.test_faults.get(name)
         return w is not None and self.core.t_started is not None and w[0] <= t - self.core.t_started < w[1]
 
-    def _send(self, now, cmd: Command | None):
-        if self.holding or self._fault("mute_setpoints", now):
+    def _send(self, now, cmd: Command | None, fresh_pos: bool = True):
+        """This period's setpoint. The z position field only while the position is fresh: PX4
+        takes a z position as a position setpoint and drops OFFBOARD without a valid horizontal
+        position estimate, so a VIO dropout gets a velocity-only hold (vz = 0) instead."""
+        if not self.streaming or self._fault("mute_setpoints", now):
             return
         tel = self.px4.telemetry
-        z = self.cfg.altitude_m
-        if cmd is None or cmd.mode != FORMATION:
+        z = self.cfg.altitude_m if fresh_pos else None
+        if cmd is None or cmd.mode != FORMATION or self.mode_exit.state != "idle":
             psi = None if cmd is None or not math.isfinite(cmd.psi_sp) else cmd.psi_sp
+            if cmd is None and self.core.state_f is None and self.cfg.launch_yaw is not None:
+                psi = float(self.cfg.launch_yaw)  # before t0: turn to the surveyed launch heading
+            self._v_ref = None
             self.px4.hold_setpoint(now, z_enu=z, psi_enu=psi)
             return
-        v = tel.vel_enu[:2] + cmd.u * self.art.dt
+        # the velocity setpoint integrates the commanded acceleration (v_ref += u dt, kept within
+        # V_REF_MAX_DEV of the measured velocity), with u as feed-forward: a consistent trajectory.
+        # v_now + u dt instead (re-anchored on the measured velocity every period) made PX4 realise
+        # about 0.6 of a step in u (measured on SITL SIH): its velocity loop then fights the feed-forward.
+        v_meas = tel.vel_enu[:2]
+        v_prev = v_meas if self._v_ref is None or not np.all(np.isfinite(self._v_ref)) else self._v_ref
+        v = v_prev + cmd.u * self.art.dt
+        dev = v - v_meas
+        n = float(np.hypot(dev[0], dev[1]))
+        if n > V_REF_MAX_DEV:
+            v = v_meas + dev * (V_REF_MAX_DEV / n)
+        self._v_ref = v
         if not self.px4.send_setpoint(np.array([v[0], v[1], 0.0]), np.array([cmd.u[0], cmd.u[1], 0.0]),
                                       psi_enu=cmd.psi_sp, z_enu=z, now=now):
             self.core.event(now, "setpoint_refused", "a non-finite setpoint was not sent; hold instead")
             self.px4.hold_setpoint(now, z_enu=z)
 
+    def _stop_streaming(self, now, why):
+        if self.streaming:
+            self.streaming = False
+            self.core.event(now, "setpoints_stopped", why)
+
     def _check_vehicle(self, now):
+        px4 = self.px4
+        if px4.t_heartbeat > -math.inf:
+            m = (px4.vehicle_mode, px4.armed)
+            if m != self._hb_mode_prev:
+                self._hb_mode_prev = m
+                self.core.event(now, "vehicle_mode", f"{m[0]} {'armed' if m[1] else 'disarmed'}")
+        was_active = self.handshake.state == "active"
         st = self.handshake.step(now)
+        if st == "active" and not was_active:
+            self.core.event(now, "handshake_active", f"flying after {self.handshake.seconds():.2f} s of handshake")
+            self._write_stats()  # a first statistics file (the handshake), in case this process dies later
         if st == "failed" and "offboard_lost" not in self.core.active and self.handshake.reason:
             name = "offboard_lost" if self.handshake.event_time("offboard_lost") else "handshake_failed"
             self.core._set(now, name, True, self.handshake.reason)
+            # never back: PX4 re-enters OFFBOARD by itself when setpoints return after its failsafe
+            self._stop_streaming(now, f"{name}: PX4 flies its own failsafe (mode {px4.vehicle_mode}); "
+                                      "no re-engagement")
+        ex = self.mode_exit.step(now)
+        for t, name, detail in self.mode_exit.events[self._exit_logged:]:
+            self.core.event(t, name, detail)
+        self._exit_logged = len(self.mode_exit.events)
+        if ex == "done":
+            self._stop_streaming(now, f"the vehicle is in {px4.vehicle_mode}: setpoints no longer needed")
         live = set(self.link.live_neighbours(now))
         for j in sorted(self.live_prev - live):
             self.core.event(now, "neighbour_lost", f"agent {j} silent for {self.link.timeout_s:g} s")
@@ -287,7 +349,7 @@ class Runtime:
             self.px4.heartbeat_if_due(now)
             if k < 0:
                 self.core.clear_ranges()  # before t0 nothing consumes them
-                self._send(now, None)
+                self._send(now, None, self.px4.telemetry_age(now)[0] <= stale)
                 self._check_vehicle(now)
                 k += 1
                 continue
@@ -296,7 +358,7 @@ class Runtime:
             except Exception as e:  # noqa: BLE001 - no exception escapes a step
                 self.core.counts["tick_errors"] += 1
                 self.core.event(self.clock(), "tick_error", "".join(traceback.format_exception_only(type(e), e)).strip())
-                self._send(self.clock(), None)
+                self._send(self.clock(), None, False)
             self.ticks += 1
             gc.collect(2 if self.ticks % 600 == 0 else 1 if self.ticks % 50 == 0 else 0)  # idle time
             now = self.clock()
@@ -329,37 +391,32 @@ class Runtime:
         self._wait_until(t_k + self.cfg.collect_s, k, until=lambda: core.have_all(k, live))
         c2 = time.perf_counter()
         cmd = core.phase_b(k, self.clock(), fresh_pos, fresh_att,
-                           flying=self.handshake.state == "active" and not self.holding)
+                           flying=self.handshake.state == "active" and self.mode_exit.state == "idle"
+                           and self.streaming)
         c3 = time.perf_counter()
         self.latency_ms.append(((c1 - c0) + (c3 - c2)) * 1e3)
         self.phase_ms.append(((c1 - c0) * 1e3, (c3 - c2) * 1e3))
         now = self.clock()
-        self._send(now, cmd)
+        self._send(now, cmd, fresh_pos)
         self._check_vehicle(now)
         if self.log is not None:
             c4 = time.perf_counter()
             core.flush_log()
             self.log_ms.append((time.perf_counter() - c4) * 1e3)
-        if not self.holding and core.persistent_fault(now):
-            self.holding = True
+        if self.mode_exit.state == "idle" and self.streaming and core.persistent_fault(now):
             core.event(now, "persistent_fault", f"{sorted(core.active)} for {core.fs.persist_s:g} s: requesting Hold")
-            self.px4.request_hold(now)
+            self.mode_exit.start(now, "persistent fault")
 
     def stop(self) -> dict:
         gc.enable()
         now = self.clock()
         if self.stop_reason:
-            self.core.event(now, "stop", f"{self.stop_reason}: requesting Hold, clean stop")
+            self.core.event(now, "stop", f"{self.stop_reason}: clean stop")
         try:
-            self.px4.request_hold(now)
-        except Exception:  # noqa: BLE001
-            pass
-        st = self.stats()
-        if self.cfg.stats:
-            tmp = self.cfg.stats + ".tmp"
-            with open(tmp, "w") as fh:
-                json.dump(st, fh, indent=1)
-            os.replace(tmp, self.cfg.stats)
+            self._hand_over(now)
+        except Exception as e:  # noqa: BLE001
+            self.core.event(self.clock(), "stop_error", repr(e))
+        st = self._write_stats()
         if self.log is not None:
             self.core.flush_log()
             self.log.write("stats", {}, {k: v for k, v in st.items() if k != "events"})
@@ -369,6 +426,37 @@ class Runtime:
                 c.close()
             except Exception:  # noqa: BLE001
                 pass
+        return st
+
+    def _hand_over(self, now, wait_s: float = 4.0):
+        """At the stop: a vehicle still flown by us (armed, OFFBOARD, setpoints streaming) is
+        sent to Hold (Land if refused), streaming hold setpoints until PX4 shows the new mode,
+        for up to wait_s; one already in PX4's own failsafe mode is left alone."""
+        px4 = self.px4
+        px4.poll(now)
+        if not (self.streaming and px4.armed and px4.vehicle_main_mode == self.px4_mod.PX4_MAIN_MODE_OFFBOARD):
+            return
+        self.mode_exit.start(now, "stop")
+        t_end = now + wait_s
+        while self.clock() < t_end and self.mode_exit.state != "done":
+            t = self.clock()
+            px4.poll(t)
+            px4.heartbeat_if_due(t)
+            self._send(t, None, px4.telemetry_age(t)[0] <= self.cfg.failsafe.stale_periods * self.art.dt)
+            self._check_vehicle(t)
+            time.sleep(self.art.dt)
+        self._check_vehicle(self.clock())
+
+    def _write_stats(self) -> dict:
+        st = self.stats()
+        if self.cfg.stats:
+            try:
+                tmp = self.cfg.stats + ".tmp"
+                with open(tmp, "w") as fh:
+                    json.dump(st, fh, indent=1)
+                os.replace(tmp, self.cfg.stats)
+            except OSError as e:  # a full disk must not stop the flight
+                self.core.event(self.clock(), "stats_error", repr(e))
         return st
 
     def stats(self) -> dict:
@@ -382,7 +470,10 @@ class Runtime:
             "phase_b_ms": {"p50": _pct([b for _, b in self.phase_ms], 50), "p99": _pct([b for _, b in self.phase_ms], 99)},
             "warmup_latency_ms": self.art.warmup_latency_ms, "counts": self.core.counts,
             "handshake": {"state": self.handshake.state, "reason": self.handshake.reason,
-                          "events": self.handshake.events},
+                          "events": self.handshake.events, "seconds": self.handshake.seconds(),
+                          "failsafe_mode": self.handshake.failsafe_mode},
+            "mode_exit": {"state": self.mode_exit.state, "events": self.mode_exit.events},
+            "vehicle_mode": self.px4.vehicle_mode, "vehicle_armed": self.px4.armed, "streaming": self.streaming,
             "link_dropped": dict(self.link.dropped_counts), "feed_dropped": dict(self.feed.dropped_counts),
             "setpoints_sent": self.px4.setpoints_sent, "setpoints_refused": self.px4.refused_non_finite,
             "stop_reason": self.stop_reason, "events": self.core.events,

@@ -39,13 +39,20 @@ class RuntimeConfig:
     detections: dict | None = None
     t0: float | None = None
     duration_s: float | None = None
-    preflight_s: float = 3.0
+    # before t0: parameters, setpoint stream, OFFBOARD, arming and the takeoff (PX4: 1 s spool-up,
+    # a 3 s ramp, then the climb) must fit in here; the formation's commands wait for all of it
+    preflight_s: float = 10.0
     collect_s: float = 0.03
     altitude_m: float = 2.0
     log: str | None = None
     stats: str | None = None
     failsafe: FailsafeConfig = field(default_factory=FailsafeConfig)
     test_faults: dict = field(default_factory=dict)  # test hooks, documented in FAULT_HOOKS
+    # the heading to take before t0 (ENU rad, e.g. toward the target as the launch layout was
+    # surveyed); None: PX4 holds whatever heading the vehicle has (a yaw-ignored setpoint)
+    launch_yaw: float | None = None
+    vehicle_sysid: int | None = None  # the autopilot's MAVLink system id (None: agent_id + 1)
+    px4_params: bool = True  # set and confirm circumnav_onboard.px4_params.REQUIRED_PARAMS before OFFBOARD
     realtime_priority: int | None = 10  # SCHED_FIFO priority of the loop (None: the default scheduler)
     allow_placeholder_key: bool = False
 

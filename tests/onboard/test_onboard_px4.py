@@ -72,9 +72,10 @@ class Rig:
         return until() if until is not None else None
 
     def activate(self, z_enu=2.0, **hs_kw):
-        """Stream hold setpoints and run the handshake to "active"."""
+        """Stream hold setpoints and run the handshake (parameters, OFFBOARD, arming, takeoff) to "active"."""
+        hs_kw.setdefault("takeoff_alt_m", z_enu)
         self.hs = P.OffboardHandshake(self.link, **hs_kw)
-        ok = self.run(8.0, hold(z_enu), until=lambda: self.hs.state in P.OffboardHandshake.TERMINAL)
+        ok = self.run(20.0, hold(z_enu), until=lambda: self.hs.state in P.OffboardHandshake.TERMINAL)
         assert ok and self.hs.state == "active", (self.hs.state, self.hs.reason, self.hs.events)
 
     def close(self):
@@ -165,20 +166,24 @@ def test_offboard_handshake_in_order(rig):
     rig.activate(z_enu=2.0)
     ev = rig.hs.events
     names = [n for _, n in ev]
-    order = ["first_setpoint", "request_offboard", "offboard_confirmed", "arm_sent", "arm_ack", "active"]
+    order = ["params_set", "params_confirmed", "request_offboard", "offboard_confirmed", "arm_sent", "arm_ack",
+             "armed", "takeoff_done", "active"]
     idx = [names.index(n) for n in order]
     assert idx == sorted(idx), ev
     times = [rig.hs.event_time(n) for n in order]
     assert times == sorted(times), ev
-    assert times[1] - times[0] >= 1.5 - 1e-9, ev  # >= stream_s = 1.5 s (> PX4's 1 s) before asking
-    assert times[3] > times[1] and times[4] > times[3] and times[5] >= times[4]
+    t_req = rig.hs.event_time("request_offboard")
+    assert t_req - rig.hs.event_time("first_setpoint") >= 1.5 - 1e-9, ev  # >= stream_s = 1.5 s before asking
+    # the takeoff: PX4's 1 s spool-up and 3 s ramp come before the altitude is reached
+    assert rig.hs.event_time("takeoff_done") - rig.hs.event_time("armed") > 1.0, ev
+    assert rig.veh.params["COM_OBL_RC_ACT"] == 4  # the parameters the runtime relies on, set
     assert rig.veh.mode == "OFFBOARD" and rig.veh.armed
     assert rig.link.vehicle_mode == "OFFBOARD" and rig.link.armed
     assert rig.link.acks[mavlink.MAV_CMD_COMPONENT_ARM_DISARM][0] == mavlink.MAV_RESULT_ACCEPTED
     assert rig.link.acks[mavlink.MAV_CMD_DO_SET_MODE][0] == mavlink.MAV_RESULT_ACCEPTED
     # the vehicle's own log agrees: OFFBOARD first, then armed
     vtexts = [x for _, x in rig.veh.events]
-    assert vtexts.index("mode HOLD -> OFFBOARD (commanded)") < vtexts.index("armed in OFFBOARD")
+    assert vtexts.index("mode POSCTL -> OFFBOARD (commanded)") < vtexts.index("armed in OFFBOARD")
     # and it flies to the commanded altitude (z position mask honoured)
     rig.run(4.0, hold(2.0))
     p, v, _ = rig.veh.truth
@@ -188,50 +193,70 @@ def test_offboard_handshake_in_order(rig):
     assert 0 <= a_pos <= 0.1 and 0 <= a_att <= 0.1
 
 
-def test_offboard_denied_without_proof_of_life(rig):
+def test_offboard_and_arming_answers_as_px4(rig):
+    """PX4's answers (measured on SITL SIH): OFFBOARD while disarmed is ACCEPTED even without
+    setpoints; arming without a live setpoint stream is TEMPORARILY_REJECTED (never DENIED);
+    with the stream it is ACCEPTED."""
     link, veh = rig.link, rig.veh
     rig.run(0.5)
-    # no setpoints at all
     assert link.request_mode(P.PX4_MAIN_MODE_OFFBOARD)
     rig.tick()
-    assert link.acks[mavlink.MAV_CMD_DO_SET_MODE][0] == mavlink.MAV_RESULT_DENIED and veh.mode == "HOLD"
-    # a 1 Hz stream (< 2 Hz) for 3 s
-    for _ in range(3):
-        link.hold_setpoint(z_enu=2.0)
-        rig.run(1.0)
-    link.hold_setpoint(z_enu=2.0)
-    link.request_mode(P.PX4_MAIN_MODE_OFFBOARD)
-    rig.tick()
-    assert link.acks[mavlink.MAV_CMD_DO_SET_MODE][0] == mavlink.MAV_RESULT_DENIED and veh.mode == "HOLD"
-    # 10 Hz but only for 0.5 s
-    rig.run(0.5, hold(2.0))
-    link.request_mode(P.PX4_MAIN_MODE_OFFBOARD)
-    rig.tick(hold(2.0))
-    assert link.acks[mavlink.MAV_CMD_DO_SET_MODE][0] == mavlink.MAV_RESULT_DENIED and veh.mode == "HOLD"
-    # arming is refused without a stream, too
-    rig.run(1.0)
+    assert link.acks[mavlink.MAV_CMD_DO_SET_MODE][0] == mavlink.MAV_RESULT_ACCEPTED and veh.mode == "OFFBOARD"
     link.arm()
     rig.tick()
     assert link.acks[mavlink.MAV_CMD_COMPONENT_ARM_DISARM][0] == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
     assert not veh.armed
-    # 1.2 s at 10 Hz: accepted
+    link.arm(force=True)  # forcing does not skip the checks
+    rig.tick()
+    assert link.acks[mavlink.MAV_CMD_COMPONENT_ARM_DISARM][0] == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
     rig.run(1.2, hold(2.0))
-    link.request_mode(P.PX4_MAIN_MODE_OFFBOARD)
+    link.arm()
     rig.tick(hold(2.0))
-    assert link.acks[mavlink.MAV_CMD_DO_SET_MODE][0] == mavlink.MAV_RESULT_ACCEPTED and veh.mode == "OFFBOARD"
-    assert sum("OFFBOARD denied" in x for _, x in veh.events) == 3
+    assert link.acks[mavlink.MAV_CMD_COMPONENT_ARM_DISARM][0] == mavlink.MAV_RESULT_ACCEPTED and veh.armed
+    assert all(r != mavlink.MAV_RESULT_DENIED for _, _, r in link.ack_log)
 
 
-def test_handshake_fails_on_denied():
-    """A handshake that asks too early (stream_s = 0.3 < the vehicle's 1 s) gets DENIED: failed."""
-    r = Rig()
-    try:
-        r.hs = P.OffboardHandshake(r.link, stream_s=0.3)
-        r.run(3.0, hold(2.0), until=lambda: r.hs.state in P.OffboardHandshake.TERMINAL)
-        assert r.hs.state == "failed" and "refused" in r.hs.reason, (r.hs.reason, r.hs.events)
-        assert not r.veh.armed and r.veh.mode == "HOLD"
-    finally:
-        r.close()
+class _FakeLink:
+    """Just enough of a Px4Link for the handshake: it answers every command with ``result``."""
+
+    def __init__(self, result):
+        self.result, self.acks, self.params = result, {}, {}
+        self.vehicle_main_mode, self.vehicle_mode, self.armed, self.t_heartbeat = 3, "POSCTL", False, 0.0
+        self.stream_start_t = self.first_setpoint_t = 0.0
+        self.sent = []
+
+    def _now(self, now):
+        return now
+
+    def stream_live(self, now):
+        return True
+
+    def request_mode(self, main, sub, now, confirmation=0):
+        self.sent.append(("mode", now))
+        self.acks[mavlink.MAV_CMD_DO_SET_MODE] = (self.result, now)
+
+    def arm(self, now, confirmation=0):
+        self.acks[mavlink.MAV_CMD_COMPONENT_ARM_DISARM] = (self.result, now)
+
+
+@pytest.mark.parametrize("result,final", [(mavlink.MAV_RESULT_DENIED, True), (mavlink.MAV_RESULT_FAILED, True),
+                                          (mavlink.MAV_RESULT_TEMPORARILY_REJECTED, False)])
+def test_handshake_final_refusals_and_retries(result, final):
+    """DENIED/FAILED (other autopilots, older PX4) end the handshake at once; PX4's own
+    TEMPORARILY_REJECTED is retried every retry_s until the timeout."""
+    link = _FakeLink(result)
+    hs = P.OffboardHandshake(link, params={}, timeout_s=5.0)
+    t = 0.0
+    while hs.state not in hs.TERMINAL and t < 10.0:
+        t += 0.1
+        hs.step(t)
+    assert hs.state == "failed"
+    if final:
+        assert "refused" in hs.reason and t < 2.0, (hs.reason, t)
+        assert len(link.sent) == 1
+    else:
+        assert "timeout" in hs.reason and t > 5.0, (hs.reason, t)
+        assert len(link.sent) >= 6  # resent every 0.5 s
 
 
 def test_handshake_times_out_without_vehicle():
@@ -248,7 +273,9 @@ def test_handshake_times_out_without_vehicle():
         r.close()
 
 
-def test_setpoints_ignored_outside_offboard(rig):
+def test_setpoints_ignored_outside_offboard():
+    rig = Rig(global_position=True)  # Hold (and arming in it) needs a global position
+    rig_close = rig.close
     link, veh = rig.link, rig.veh
     p0 = veh.truth[0]
     go = lambda link, now: link.send_setpoint([1.0, 0.0, 0.0], [0.5, 0.0], z_enu=2.0, now=now)  # noqa: E731
@@ -262,25 +289,29 @@ def test_setpoints_ignored_outside_offboard(rig):
     p, v, _ = veh.truth
     np.testing.assert_array_equal(p, p0)  # ... but not acted on: it stays on the ground
     assert np.all(v == 0) and veh.mode == "HOLD" and link.vehicle_mode == "HOLD"
+    rig_close()
 
 
-def test_offboard_loss_failsafe_to_hold(rig):
+def test_offboard_loss_failsafe_lands_and_px4_would_re_engage(rig):
     link, veh = rig.link, rig.veh
     rig.activate(z_enu=2.0)
     rig.run(3.0, hold(2.0))
     t_last = link.last_setpoint_t
     rig.run(1.6)  # no setpoints for > COM_OF_LOSS_T = 1 s
-    assert veh.mode == "HOLD"
+    assert veh.mode == "LAND"  # COM_OBL_RC_ACT = 4, set by the handshake
     ev = [(t, x) for t, x in veh.events if "offboard loss" in x]
-    assert len(ev) == 1 and 1.0 < ev[0][0] - t_last <= 1.0 + 0.01, veh.events
+    assert len(ev) == 1 and 1.0 - 1e-9 <= ev[0][0] - t_last <= 1.0 + 0.01, veh.events
     rig.run(1.2)  # the next HEARTBEAT carries the new mode
-    assert link.vehicle_mode == "HOLD" and link.vehicle_main_mode == P.PX4_MAIN_MODE_AUTO
-    assert link.vehicle_sub_mode == P.PX4_AUTO_SUB_LOITER and link.t_heartbeat > ev[0][0]
-    assert rig.hs.state == "failed" and "left OFFBOARD" in rig.hs.reason
+    assert link.vehicle_mode == "LAND" and link.vehicle_main_mode == P.PX4_MAIN_MODE_AUTO
+    assert link.vehicle_sub_mode == P.PX4_AUTO_SUB_LAND and link.t_heartbeat > ev[0][0]
+    assert rig.hs.state == "failed" and "left OFFBOARD" in rig.hs.reason and rig.hs.failsafe_mode == "LAND"
     assert [n for _, n in rig.hs.events][-2:] == ["offboard_lost", "failed"]
     p, v, _ = veh.truth
-    assert -p[2] == pytest.approx(2.0, abs=0.1) and np.abs(v).max() < 0.1  # holds where it was
-    assert veh.armed
+    assert -p[2] < 2.0 - 0.3 and v[2] > 0.3  # coming down (NED z velocity positive)
+    # setpoints coming back: PX4 (and so the test vehicle) re-enters OFFBOARD by itself; this is
+    # why the runtime stops streaming for good after an offboard loss
+    rig.run(1.0, hold(2.0))
+    assert veh.mode == "OFFBOARD" and any("resumed" in x for _, x in veh.events)
 
 
 def test_non_finite_setpoint_refused(rig):
@@ -417,12 +448,17 @@ def test_land_and_crash(rig):
     rig.activate(z_enu=2.0)
     rig.run(3.0, hold(2.0))
     assert link.request_land()
-    z = []
-    rig.run(6.0, hold(2.0), until=lambda: z.append(veh.truth[0][2]) or not veh.armed)
+    z, t = [], []
+    rig.run(9.0, hold(2.0), until=lambda: z.append(veh.truth[0][2]) or t.append(rig.t) or not veh.armed)
     assert veh.mode == "LAND" and not veh.armed and veh.truth[0][2] == 0.0
+    z = np.array(z)
     rates = np.diff(z) * TICK_HZ
-    assert np.all(rates[-10:-1] == pytest.approx(0.7, abs=0.02)), rates  # descends at 0.7 m/s
+    air = np.flatnonzero(z[1:] < -0.05)
+    assert np.all(rates[air[-8:]] == pytest.approx(0.7, abs=0.02)), rates  # descends at 0.7 m/s
     assert rates.max() < 0.72
+    # disarmed COM_DISARM_LAND = 2 s after the touchdown (PX4's auto-disarm), not at it
+    t_touch = t[int(np.flatnonzero(z >= 0.0)[0])]
+    assert t[-1] - t_touch == pytest.approx(2.0, abs=0.15), (t_touch, t[-1])
     assert any("landed: disarmed" in x for _, x in veh.events)
     rig.run(1.2)
     assert not link.armed and link.vehicle_mode == "LAND"

@@ -7,7 +7,8 @@ and the start-up), shared by every test here. Faults (t since the formation star
   agent 0: a NaN yaw fed to its step functions for 0.5 s at 2 s (non-finite step output), MAVLink telemetry
            discarded from 9 s to 12 s (stale telemetry; with persist_s = 2 s a persistent fault
            and a Hold request);
-  agent 1: no setpoints from 3 s to 4.5 s (the vehicle's offboard-loss failsafe -> Hold);
+  agent 1: no setpoints from 3 s to 4.5 s (the vehicle's offboard-loss failsafe -> Land; the
+           runtime then stops streaming, so the vehicle does not re-engage);
   agent 2: its process frozen (SIGSTOP) from 5 s to 7 s (a frozen neighbour), then it fails
            for good at 13 s (SIGKILL; the world stops its vehicle);
   at 6 s two forged neighbour packets (unsigned; signed with a wrong key) hit agent 0.
@@ -75,12 +76,18 @@ def test_killed_telemetry_holds_then_requests_hold(run):
 
 
 def test_offboard_loss_in_the_vehicle(run):
+    """Muted setpoints: the vehicle's failsafe (COM_OBL_RC_ACT = 4, set by the runtime) lands it
+    COM_OF_LOSS_T = 1 s after the last setpoint; the runtime sees it, stops streaming for good,
+    so the vehicle never re-enters OFFBOARD by itself (as PX4 would if setpoints came back)."""
     r, _ = run
-    lost = [e for e in r["world"]["vehicle_events"] if e["agent"] == 1 and "HOLD" in e["text"]
-            and 3.5 < e["t_rel"] < 4.5]
-    assert lost, r["world"]["vehicle_events"]  # COM_OF_LOSS_T = 1 s after the last setpoint
+    lost = [e for e in r["world"]["vehicle_events"] if e["agent"] == 1 and "offboard loss" in e["text"]
+            and "Land" in e["text"] and 3.5 < e["t_rel"] < 4.5]
+    assert lost, r["world"]["vehicle_events"]
     e = events(r, 1, "offboard_lost")
     assert e and e[0]["t_rel"] > lost[0]["t_rel"] - 0.05
+    stopped = events(r, 1, "setpoints_stopped")
+    assert stopped and stopped[0]["t_rel"] >= e[0]["t_rel"]
+    assert not any(ev["agent"] == 1 and "resumed" in ev["text"] for ev in r["world"]["vehicle_events"])
 
 
 def test_frozen_neighbour_dropped_and_back(run):
