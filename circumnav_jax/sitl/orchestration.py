@@ -44,7 +44,14 @@ import time
 
 import numpy as np
 
-__all__ = ["run_sitl", "free_udp_ports"]
+__all__ = ["run_sitl", "free_udp_ports", "PX4_SIH_TUNING"]
+
+#: the SIH quadrotor's tuning used with real PX4, set by each runtime with its required
+#: parameters: the horizontal velocity-loop gain raised from PX4's 1.8 (1/s) so that PX4 follows
+#: the runtime's velocity-and-acceleration trajectory closer. Measured, 3 agents, seed 0:
+#: radius error RMS 0.41 -> 0.31 m (40 s runs), 0.60 -> 0.39 m (90 s); PX4 still realises a
+#: commanded acceleration about 0.2 s late (its attitude loop), which no such gain removes.
+PX4_SIH_TUNING = {"MPC_XY_VEL_P_ACC": 4.0}
 
 
 def free_udp_ports(n: int) -> list[int]:
@@ -166,7 +173,7 @@ def run_sitl(n_agents: int = 3, duration_s: float = 60.0, *, fail_slot: int | No
                "duration_s": None, "log": os.path.join(out_dir, f"agent{i}.cnlog"),
                "stats": os.path.join(out_dir, f"agent{i}.stats.json"), "test_faults": (test_faults or {}).get(i, {}),
                "failsafe": failsafe or {}, "vehicle_sysid": sysids[i], "preflight_s": preflight_s,
-               "launch_yaw": float(yaw0[i])}
+               "launch_yaw": float(yaw0[i]), "px4_params_extra": dict(PX4_SIH_TUNING) if autopilot == "px4" else {}}
         for f in (cfg["log"], cfg["stats"]):
             if os.path.exists(f):
                 os.remove(f)

@@ -168,8 +168,11 @@ class Runtime:
         self.px4_mod = px4_mod
         sysid = cfg.agent_id + 1 if cfg.vehicle_sysid is None else int(cfg.vehicle_sysid)
         self.px4 = px4_mod.Px4Link(cfg.mavlink, sysid=sysid, target_system=sysid, clock=clock)
-        self.handshake = px4_mod.OffboardHandshake(self.px4, params=None if cfg.px4_params else {},
-                                                   takeoff_alt_m=cfg.altitude_m)
+        params = dict(px4_mod.REQUIRED_PARAMS) if cfg.px4_params else {}
+        for name, value in cfg.px4_params_extra.items():
+            params[name] = (value, px4_mod.mavlink.MAV_PARAM_TYPE_INT32 if isinstance(value, int)
+                            else px4_mod.mavlink.MAV_PARAM_TYPE_REAL32)
+        self.handshake = px4_mod.OffboardHandshake(self.px4, params=params, takeoff_alt_m=cfg.altitude_m)
         self.mode_exit = px4_mod.ModeExit(self.px4)
         self.streaming = True  # False once the runtime has handed the vehicle to PX4 for good
         self.stop_reason = None

@@ -53,6 +53,9 @@ class RuntimeConfig:
     launch_yaw: float | None = None
     vehicle_sysid: int | None = None  # the autopilot's MAVLink system id (None: agent_id + 1)
     px4_params: bool = True  # set and confirm circumnav_onboard.px4_params.REQUIRED_PARAMS before OFFBOARD
+    # more PX4 parameters to set and confirm the same way, {name: value} (an int is INT32, a
+    # float REAL32): the vehicle's own tuning, e.g. {"MPC_XY_VEL_P_ACC": 4.0} in the PX4 SITL
+    px4_params_extra: dict = field(default_factory=dict)
     realtime_priority: int | None = 10  # SCHED_FIFO priority of the loop (None: the default scheduler)
     allow_placeholder_key: bool = False
 
@@ -73,6 +76,11 @@ class RuntimeConfig:
         badf = sorted(set(d.get("test_faults", {})) - set(FAULT_HOOKS))
         if badf:
             raise ValueError(f"runtime config: unknown test_faults {badf} (known: {sorted(FAULT_HOOKS)})")
+        extra = d.get("px4_params_extra", {}) or {}
+        bad = sorted(k for k, v in extra.items() if not isinstance(k, str) or len(k) > 16
+                     or isinstance(v, bool) or not isinstance(v, (int, float)))
+        if bad:
+            raise ValueError(f"runtime config: px4_params_extra needs names of <= 16 characters and numbers, bad: {bad}")
         return cls(failsafe=FailsafeConfig(**fs), **d)
 
 

@@ -541,3 +541,22 @@ def test_px4_modules_do_not_import_circumnav_jax(module, banned):
             "print(bad); sys.exit(1 if bad else 0)")
     r = subprocess.run([sys.executable, "-c", code, _ONBOARD], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_parameters_set_and_confirmed_or_named_when_not(rig):
+    """The handshake sets the runtime's PX4 parameters and confirms each from PARAM_VALUE; a
+    parameter the autopilot does not know (no reply) fails the handshake, naming it."""
+    from circumnav_onboard.runtime_config import RuntimeConfig
+
+    link, veh = rig.link, rig.veh
+    params = dict(P.REQUIRED_PARAMS, NOT_A_PARAM=(1.0, mavlink.MAV_PARAM_TYPE_REAL32))
+    rig.hs = P.OffboardHandshake(link, params=params, timeout_s=30.0)
+    rig.run(12.0, hold(2.0), until=lambda: rig.hs.state != "params")
+    assert rig.hs.state == "failed" and "NOT_A_PARAM" in rig.hs.reason, rig.hs.reason
+    for name, (value, _) in P.REQUIRED_PARAMS.items():
+        assert veh.params[name] == value and link.params[name][0] == value, name
+    assert not veh.armed and veh.mode != "OFFBOARD"
+    base = {"agent_id": 0, "artifacts": "a", "initial_positions": [[0, 0], [1, 0]]}
+    with pytest.raises(ValueError, match="px4_params_extra"):
+        RuntimeConfig.from_dict(dict(base, px4_params_extra={"MPC_XY_VEL_P_ACC": "fast"}))
+    assert RuntimeConfig.from_dict(dict(base, px4_params_extra={"MPC_XY_VEL_P_ACC": 4.0})).px4_params_extra
