@@ -19,7 +19,7 @@ REQUIRED_KEYS = ("n_agents", "t0", "duration_s", "mav_ports", "feed_ports", "out
 OPTIONAL_KEYS = ("fail_slot", "fail_at_s", "seed", "noise", "stereo", "path", "occluders", "init_radius",
                  "altitude_m", "host", "vehicle", "metrics", "flush_every_s", "max_backlog_s", "plot",
                  "autopilot", "failure", "sysids", "linger_s")
-VEHICLE_KEYS = ("vio_sigma", "com_of_loss_t", "telemetry_hz", "kv", "kp", "a_max", "global_position")
+VEHICLE_KEYS = ("vio_sigma", "com_of_loss_t", "telemetry_hz", "kv", "kp", "a_max", "accel_tau", "global_position")
 AUTOPILOTS = ("test", "px4")
 FAILURES = ("crash", "runtime")
 METRIC_KEYS = ("rho", "settle_s", "reform_tol_deg", "hold_s")

@@ -2,7 +2,8 @@
 one PX4 instance per agent (:class:`Px4Instances`), each in its own working directory.
 
 Where PX4 comes from (:func:`find_px4`), in order: ``--px4 PATH`` (``circumnav sitl``), the
-environment variable ``CIRCUMNAV_PX4``, then ``../shared/px4-sitl`` beside this checkout.
+environment variable ``CIRCUMNAV_PX4``, then ``../shared/px4-sitl`` beside this checkout
+(the one the package runs from, or the working directory's).
 PATH may be the directory holding ``px4-sih.tar.xz`` (as ``../shared/px4-sitl``), that
 archive, an unpacked tree with ``bin/px4`` and ``etc/``, or one's own PX4-Autopilot build
 directory (``build/px4_sitl_sih`` or ``build/px4_sitl_default``: ``bin/px4`` and ``etc/``).
@@ -43,10 +44,14 @@ class Px4NotFound(FileNotFoundError):
     """No usable PX4 SITL build; the message says how to get one."""
 
 
-def _checkout_default() -> str:
+def _checkout_defaults() -> list[str]:
+    """../shared/px4-sitl beside the checkout this package runs from (an editable install), and
+    beside the working directory (a checkout with the package installed into a venv)."""
     here = os.path.dirname(os.path.abspath(__file__))  # circumnav_jax/sitl
     repo = os.path.dirname(os.path.dirname(here))
-    return os.path.join(os.path.dirname(repo), "shared", "px4-sitl")
+    out = [os.path.join(os.path.dirname(repo), "shared", "px4-sitl"),
+           os.path.join(os.path.dirname(os.path.abspath(os.getcwd())), "shared", "px4-sitl")]
+    return list(dict.fromkeys(out))
 
 
 def _tree(path: str) -> str | None:
@@ -58,8 +63,17 @@ def _tree(path: str) -> str | None:
 
 
 def _cache_dir() -> str:
+    """$XDG_CACHE_HOME/circumnav (~/.cache/circumnav), or one in the temporary directory when
+    that is not writable."""
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return os.path.join(base, "circumnav")
+    d = os.path.join(base, "circumnav")
+    try:
+        os.makedirs(d, exist_ok=True)
+        if os.access(d, os.W_OK):
+            return d
+    except OSError:
+        pass
+    return os.path.join(tempfile.gettempdir(), f"circumnav-cache-{os.getuid()}")
 
 
 def _unpack(archive: str) -> str:
@@ -93,7 +107,7 @@ def find_px4(path: str | None = None) -> str:
     """The root of a PX4 SITL tree (``bin/px4``, ``etc/``), unpacking an archive if needed
     (module docstring); :class:`Px4NotFound` saying how to get one otherwise."""
     given = path or os.environ.get(ENV_VAR)
-    candidates = [given] if given else [_checkout_default()]
+    candidates = [given] if given else _checkout_defaults()
     for c in candidates:
         c = os.path.abspath(os.path.expanduser(c))
         if os.path.isfile(c) and c.endswith((".tar.xz", ".tar.gz", ".tar")):

@@ -146,14 +146,14 @@ class TestVehicle(Px4Rules):
     def __init__(self, sysid: int = 1, remote: tuple[str, int] = ("127.0.0.1", 14540), *,
                  position_ned=(0.0, 0.0, 0.0), yaw_ned: float = 0.0, vio_sigma: float = 0.0,
                  seed: int = 0, com_of_loss_t: float = 1.0, telemetry_hz: float = 50.0,
-                 kv: float = 2.0, kp: float = 1.0, a_max: float = 5.0,
+                 kv: float = 2.0, kp: float = 1.0, a_max: float = 5.0, accel_tau: float = 0.0,
                  clock: Callable[[], float] = time.monotonic, global_position: bool = False,
                  params: dict | None = None):
         self.sysid = int(sysid)
         self.compid = 1
         self.remote = (str(remote[0]), int(remote[1]))
         self.clock = clock
-        super().__init__(position_ned, yaw_ned, vio_sigma, seed, kv, kp, a_max)
+        super().__init__(position_ned, yaw_ned, vio_sigma, seed, kv, kp, a_max, accel_tau)
         self._init_rules(global_position=global_position, params=params, com_of_loss_t=com_of_loss_t)
         self.conn = mavutil.mavlink_connection(f"udpout:{self.remote[0]}:{self.remote[1]}",
                                                source_system=self.sysid, source_component=self.compid)

@@ -72,7 +72,7 @@ class PointMassVehicle:
     """
 
     def __init__(self, position_ned=(0.0, 0.0, 0.0), yaw_ned: float = 0.0, vio_sigma: float = 0.0,
-                 seed: int = 0, kv: float = 2.0, kp: float = 1.0, a_max: float = 5.0):
+                 seed: int = 0, kv: float = 2.0, kp: float = 1.0, a_max: float = 5.0, accel_tau: float = 0.0):
         self.p = np.array(position_ned, dtype=np.float64).reshape(3)
         self.ground_z = float(self.p[2])
         self.v = np.zeros(3)
@@ -83,6 +83,11 @@ class PointMassVehicle:
         self.rng = np.random.default_rng(seed)
         self.drift = np.zeros(2)
         self.kv, self.kp, self.a_max = float(kv), float(kp), float(a_max)
+        # the time constant (s) of a first-order lag between the commanded and the realised
+        # horizontal acceleration (a real multicopter's attitude loop: PX4 SIH responds about
+        # 0.2 s late); 0: none
+        self.accel_tau = float(accel_tau)
+        self.a_real = np.zeros(2)
 
         self.mode = "POSCTL"
         self.armed = False
@@ -232,6 +237,10 @@ class PointMassVehicle:
                 self.yaw_rate = 0.0
             self.yaw = float(wrap_pi(self.yaw + self.yaw_rate * dt))
             a = a_cmd + d
+            if self.accel_tau > 0.0:
+                self.a_real += (a_cmd[:2] - self.a_real) * (dt / (self.accel_tau + dt))
+                a = a.copy()
+                a[:2] = self.a_real + d[:2]
             if self.on_ground and a[2] >= 0.0:  # resting on the ground: no sliding, no sinking
                 self._rest(now)
                 return

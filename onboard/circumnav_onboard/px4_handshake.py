@@ -42,7 +42,8 @@ class OffboardHandshake:
     DENIED/FAILED/UNSUPPORTED, when the vehicle disarms before "active" (PX4's auto-disarm:
     about 11 s armed without takeoff), or when the HEARTBEAT shows the vehicle left OFFBOARD
     or disarmed after the mode was confirmed (the offboard-loss failsafe, a pilot, PX4's
-    disarm after landing). ``failsafe_mode`` is the mode PX4 was then in.
+    disarm after landing). ``failsafe_mode`` is the mode PX4 was then in. "handed_over"
+    (:meth:`hand_over`): the runtime itself sends the vehicle to Hold or Land.
 
     Once failed, the handshake never starts again: the caller must stop streaming setpoints,
     because PX4 re-enters OFFBOARD by itself (within 0.2 s) when setpoints come back after its
@@ -52,7 +53,7 @@ class OffboardHandshake:
     request_offboard (request_offboard_retry, offboard_ack), offboard_confirmed, arm_sent
     (arm_retry), arm_ack, armed, takeoff_done, active; and offboard_lost / failed."""
 
-    TERMINAL = ("active", "failed")
+    TERMINAL = ("active", "failed", "handed_over")
 
     def __init__(self, link: Px4Link, *, stream_s: float = 1.5, retry_s: float = 0.5,
                  timeout_s: float = 30.0, params: dict | None = None, takeoff_alt_m: float | None = None,
@@ -97,10 +98,17 @@ class OffboardHandshake:
         a = self.link.acks.get(command)
         return a if a is not None and a[1] >= t0 else None
 
+    def hand_over(self, now: float) -> None:
+        """The runtime itself takes the vehicle out of OFFBOARD (Hold/Land, :class:`ModeExit`):
+        from now on leaving OFFBOARD is expected, not an offboard loss (state "handed_over")."""
+        if self.state != "failed":
+            self.state = "handed_over"
+            self._event(now, "handed_over")
+
     def step(self, now: float | None = None) -> str:
         link = self.link
         now = link._now(now)
-        if self.state == "failed":
+        if self.state in ("failed", "handed_over"):
             return self.state
         if self.state == "active":
             if link.t_heartbeat > self._active_t and (

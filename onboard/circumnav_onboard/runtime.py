@@ -49,14 +49,11 @@ Failsafes (each logged to the flight log and ``events`` with a reason, on entry 
   (AUTO.LOITER) from PX4, Land if Hold is refused (:class:`.px4.ModeExit`: PX4 refuses Hold
   without a global position); hold setpoints keep streaming until the HEARTBEAT shows the
   new mode, then the stream stops;
-* ``offboard_lost``: PX4 left OFFBOARD or disarmed (its offboard-loss failsafe, a pilot,
-  its disarm after landing) -> logged, and the setpoint stream stops for good: PX4 would
-  re-enter OFFBOARD by itself within 0.2 s of setpoints coming back, so streaming on would be
-  a silent re-engagement;
+* ``offboard_lost``: PX4 left OFFBOARD or disarmed (its failsafe, a pilot, its disarm after
+  landing) -> logged; the stream stops for good (PX4 would re-enter OFFBOARD by itself);
 * ``handshake_failed``: parameters not confirmed, OFFBOARD or arming refused, auto-disarm
   before takeoff, timeout -> the stream stops;
-* a position older than 3 periods also changes the setpoint: velocity-only (vz = 0, no z
-  position field), since a z position field makes PX4 require a valid horizontal position;
+* a stale position also makes the setpoint velocity-only (no z position field: see _send);
 * ``neighbour_lost`` / ``neighbour_back``: the link's timeout (the step's own liveness
   re-derives N and G from the same silence);
 * SIGINT/SIGTERM -> a vehicle still flown by the runtime is sent to Hold (Land if refused);
@@ -408,6 +405,7 @@ class Runtime:
             self.log_ms.append((time.perf_counter() - c4) * 1e3)
         if self.mode_exit.state == "idle" and self.streaming and core.persistent_fault(now):
             core.event(now, "persistent_fault", f"{sorted(core.active)} for {core.fs.persist_s:g} s: requesting Hold")
+            self.handshake.hand_over(now)
             self.mode_exit.start(now, "persistent fault")
 
     def stop(self) -> dict:
@@ -439,6 +437,7 @@ class Runtime:
         px4.poll(now)
         if not (self.streaming and px4.armed and px4.vehicle_main_mode == self.px4_mod.PX4_MAIN_MODE_OFFBOARD):
             return
+        self.handshake.hand_over(now)
         self.mode_exit.start(now, "stop")
         t_end = now + wait_s
         while self.clock() < t_end and self.mode_exit.state != "done":

@@ -50,7 +50,7 @@ def test_runs_and_reports(run):
     for k in ("radius_rms", "spacing_err_deg", "step_latency_p99_ms", "jitter_p99_ms", "failsafe_events"):
         assert k in r
     assert np.isfinite(r["radius_rms"]) and r["step_latency_p99_ms"] > 0 and r["jitter_p99_ms"] >= 0
-    assert r["handshake"]["0"] in ("active", "failed") and r["agents"]["0"]["ticks"] >= 150
+    assert r["handshake"]["0"] in ("active", "handed_over") and r["agents"]["0"]["ticks"] >= 150
     for f in ("sitl.json", "sitl.png", "report.md", "truth.npz", "world.json"):
         assert os.path.exists(os.path.join(out, f)), f
     # the world saw the three vehicles switch to OFFBOARD and arm before the start

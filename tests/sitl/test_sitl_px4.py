@@ -24,8 +24,14 @@ from circumnav_jax.sitl.px4_sitl import Px4NotFound, find_px4  # noqa: E402
 SCENARIO = dict(n_agents=2, duration_s=16.0, fail_slot=1, fail_at_s=4.0, settle_s=3.0)
 
 
+_SHARED = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))),
+                       "shared", "px4-sitl")  # ../shared/px4-sitl beside this checkout
+
+
 def _px4_or_skip():
     try:
+        if not os.environ.get("CIRCUMNAV_PX4") and os.path.isdir(_SHARED):
+            return find_px4(_SHARED)
         return find_px4()
     except Px4NotFound as e:
         if os.environ.get("CI", "").lower() == "true":
@@ -35,10 +41,10 @@ def _px4_or_skip():
 
 @pytest.fixture(scope="module")
 def both(tmp_path_factory):
-    _px4_or_skip()
+    px4 = _px4_or_skip()
     out_px4 = str(tmp_path_factory.mktemp("sitl_px4"))
     out_test = str(tmp_path_factory.mktemp("sitl_test"))
-    r_px4 = run_sitl(**SCENARIO, out_dir=out_px4, autopilot="px4")
+    r_px4 = run_sitl(**SCENARIO, out_dir=out_px4, autopilot="px4", px4_path=px4)
     r_test = run_sitl(**SCENARIO, out_dir=out_test, autopilot="test", failure="runtime",
                       vehicle={"global_position": True})
     return r_px4, r_test
@@ -60,7 +66,7 @@ def test_px4_flies_and_its_failsafe_lands_the_failed_vehicle(both):
     assert r["autopilot"] == "px4" and len(r["px4_instances"]) == 2
     # both runtimes set PX4's parameters, armed, took off and flew: the handshake became active
     assert all(s is not None and s > 0 for s in r["handshake_seconds"].values()), r["handshake_seconds"]
-    assert r["handshake"]["0"] in ("active", "failed")  # failed only by the hand-over at the end (Hold)
+    assert r["handshake"]["0"] in ("active", "handed_over")  # handed over: Hold at the end
     # the failed vehicle: PX4's failsafe took it down in LAND, never falling, and disarmed it
     fv = r["failed_vehicle"]
     assert r["failed_agent_mode"] == "LAND", fv

@@ -444,3 +444,34 @@ def test_parameters_over_mavlink():
         gcs.close()
     with pytest.raises(ValueError):
         TestVehicle(1, ("127.0.0.1", 9), params={"NO_SUCH_PARAM": 1}).close()
+
+
+# -- the response lag (accel_tau) ----------------------------------------------------------------------------
+@pytest.mark.parametrize("tau", [0.0, 0.2])
+def test_acceleration_response_lag(tau):
+    """With accel_tau the realised horizontal acceleration follows the command as a first-order
+    lag: after a step in the feed-forward the velocity gained in the first 0.2 s is well short
+    of the lag-free 0.2 a; without it the step acts at once."""
+    r = Rig(accel_tau=tau)
+    try:
+        r.fly(z_enu=2.0, seconds=8.0)
+        a = 1.0  # m/s^2 east (ENU)
+        v0 = r.veh.v.copy()
+        vsp = [float(r.link.telemetry.vel_enu[0])]
+
+        def step(link, now):  # integrated velocity setpoint with the feed-forward, as the runtime sends
+            vsp[0] += a * 0.1
+            link.send_setpoint([vsp[0], 0.0, 0.0], [a, 0.0], z_enu=2.0, now=now)
+
+        r.run(0.2, step)
+        dv_east = float(r.veh.v[1] - v0[1])  # NED: east is index 1
+        if tau == 0.0:
+            assert dv_east == pytest.approx(0.2 * a, rel=0.1), dv_east
+        else:
+            # first-order lag over T = 0.2 s: a pure feed-forward step would give
+            # dv = a (T - tau (1 - exp(-T / tau))) = 0.126 a (0.091 a measured: the lag acts on
+            # the whole command, velocity loop included): well short of the lag-free 0.2 a
+            assert 0.06 * a < dv_east < 0.15 * a, dv_east
+            assert r.veh.a_real[1] < r.veh.a_cmd[1]  # still behind the command
+    finally:
+        r.close()
