@@ -51,7 +51,7 @@ __all__ = ["run_sitl", "free_udp_ports", "PX4_SIH_TUNING"]
 #: the runtime's velocity-and-acceleration trajectory closer. Measured, 3 agents, seed 0:
 #: radius error RMS 0.41 -> 0.31 m (40 s runs), 0.60 -> 0.39 m (90 s); PX4 still realises a
 #: commanded acceleration about 0.2 s late (its attitude loop), which no such gain removes.
-PX4_SIH_TUNING = {"MPC_XY_VEL_P_ACC": 4.0}
+PX4_SIH_TUNING = {"MPC_XY_VEL_P_ACC": 4.0, "EKF2_GPS_P_NOISE": 5.0}
 
 
 def free_udp_ports(n: int) -> list[int]:
@@ -102,7 +102,7 @@ def run_sitl(n_agents: int = 3, duration_s: float = 60.0, *, fail_slot: int | No
              progress: bool = False, startup_timeout_s: float = 300.0, test_faults: dict | None = None,
              freeze: dict | None = None, failsafe: dict | None = None, forge_at_s: float | None = None,
              autopilot: str = "test", px4_path: str | None = None, failure: str | None = None,
-             vehicle: dict | None = None, preflight_s: float = 10.0) -> dict:
+             vehicle: dict | None = None, preflight_s: float = 10.0, linger_s: float = 6.0) -> dict:
     """Run the SITL (module docstring) and return its report; x64 must be enabled (for the export).
 
     Test hooks: ``test_faults`` {agent: runtime test_faults (see circumnav_onboard.runtime
@@ -115,7 +115,9 @@ def run_sitl(n_agents: int = 3, duration_s: float = 60.0, *, fail_slot: int | No
     SIH instance per agent, :mod:`circumnav_jax.sitl.px4_sitl`, found through ``px4_path``,
     $CIRCUMNAV_PX4 or ../shared/px4-sitl). ``failure``: "crash" (the test vehicle stops dead)
     or "runtime" (only the agent's runtime is killed and the autopilot's failsafe flies on;
-    the only one with PX4, and its default). ``vehicle``: extra test-vehicle settings."""
+    the only one with PX4, and its default). ``vehicle``: extra test-vehicle settings.
+    ``linger_s``: the world serves the vehicles that long after the end (the hand-over to Hold,
+    a failsafe landing's disarm), without truth rows."""
     from circumnav_jax.agent.export import export_agent
     from circumnav_jax.sim.closed_loop import default_closed_loop_params
     from circumnav_jax.sim.scenario import default_params
@@ -192,7 +194,7 @@ def run_sitl(n_agents: int = 3, duration_s: float = 60.0, *, fail_slot: int | No
         wcfg = {"n_agents": n_agents, "t0": None, "duration_s": duration_s, "fail_slot": fail_slot,
                 "fail_at_s": fail_at_s, "seed": seed, "mav_ports": world_ports, "feed_ports": feed, "out_dir": out_dir,
                 "autopilot": autopilot, "failure": failure, "sysids": sysids,
-                "linger_s": 6.0}  # vehicles served while the runtimes hand over (Hold/Land) at the end
+                "linger_s": linger_s}  # vehicles served (no truth rows) while the runtimes hand over at the end
         if vehicle:
             wcfg["vehicle"] = vehicle
         wpath = os.path.join(out_dir, "world_config.json")

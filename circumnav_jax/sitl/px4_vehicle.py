@@ -2,7 +2,9 @@
 armed flag, read from PX4 itself; it stands in for the test vehicle in
 :class:`circumnav_jax.sitl.world.World` (the same ``vehicle_factory`` interface).
 
-Truth: SIH's ground truth, HIL_STATE_QUATERNION on PX4's SIH display link (25 Hz: lat, lon in
+Truth: SIH's ground truth, HIL_STATE_QUATERNION on PX4's SIH display link (25 Hz, moved on
+by its velocity to the moment it is read; asking for 100 Hz doubled the world's work and its
+tick jitter on 2 cores: lat, lon in
 1e-7 deg, altitude in mm, velocity in cm/s, attitude quaternion), turned into metres NED
 about the first sample (a flat-earth map around it, exact to < 1 mm over 100 m) plus this
 vehicle's start offset: every SIH instance starts at the same simulated home, so agent a's
@@ -26,6 +28,7 @@ from circumnav_onboard.px4 import decode_custom_mode, drain_messages, mavlink, m
 __all__ = ["Px4Vehicle", "EARTH_RADIUS_M"]
 
 EARTH_RADIUS_M = 6378137.0
+MAX_EXTRAPOLATION_S = 0.1
 
 
 def _yaw_from_quaternion(q) -> float:
@@ -66,7 +69,14 @@ class Px4Vehicle:
 
     @property
     def truth(self):
-        return self.p.copy(), self.v.copy(), self.yaw
+        """(position NED, velocity NED, yaw) now: the last sample moved on by its velocity for its
+        age (at most MAX_EXTRAPOLATION_S), so that 25 Hz samples serve a 200 Hz world without steps
+        of a sample period (their age alternates 0 and 20 ms against 10 Hz rows)."""
+        age = float(self.clock()) - self.t_truth
+        p = self.p.copy()
+        if 0.0 < age <= MAX_EXTRAPOLATION_S:
+            p += self.v * age
+        return p, self.v.copy(), self.yaw
 
     def fileno(self) -> int:
         return self.conn.port.fileno()

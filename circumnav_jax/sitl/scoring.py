@@ -135,8 +135,9 @@ def failed_vehicle_summary(track: dict, fail_at_s: float) -> dict:
     OFFBOARD, ``modes_after_failure`` the modes in order, ``alt_at_failure_m``,
     ``alt_end_m``, ``max_descent_m_s``, ``came_down`` (ended below 0.3 m), and ``controlled``:
     it never descended faster than UNCONTROLLED_DESCENT_M_S, and it either held (Hold, within
-    0.5 m of its altitude at the failure) or came down in a landing mode (LAND or RTL), disarmed
-    if it touched down. A test vehicle that crashed (sends nothing) has no mode: not controlled."""
+    0.5 m of its altitude at the failure) or came down in a landing mode (LAND or RTL); ``armed``
+    says whether it was disarmed by the end (PX4 disarms 2 s after its land detector fires). A
+    test vehicle that crashed (sends nothing) has no mode: not controlled."""
     t = np.asarray(track["t"], float)
     after = np.flatnonzero(t >= fail_at_s)
     before = np.flatnonzero(t < fail_at_s)
@@ -162,9 +163,8 @@ def failed_vehicle_summary(track: dict, fail_at_s: float) -> dict:
     came_down = z_end < 0.3
     held = mode == "HOLD" and abs(z_end - z_fail) < 0.5
     landing = any(m in ("LAND", "RTL") for m in modes)
-    controlled = bool(mode is not None and max_descent < UNCONTROLLED_DESCENT_M_S
-                      and (held or (landing and (not came_down or not armed))))
-    return {"mode": mode, "failsafe_mode": failsafe_mode, "armed": armed, "modes_after_failure": modes, "alt_at_failure_m": z_fail,
+    controlled = bool(mode is not None and max_descent < UNCONTROLLED_DESCENT_M_S and (held or landing))
+    return {"mode": mode, "failsafe_mode": failsafe_mode, "armed": armed, "disarmed": not armed, "modes_after_failure": modes, "alt_at_failure_m": z_fail,
             "alt_end_m": z_end, "max_descent_m_s": max_descent, "came_down": came_down, "controlled": controlled}
 
 

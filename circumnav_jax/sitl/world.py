@@ -246,6 +246,8 @@ class World:
         if k >= 0 and k % LOG_EVERY == 0 and k <= self.k_end:
             self.rows.append(t=tau, wall=time.time(), pos=pos, vel=vel, yaw=yaw, alive=self.alive,
                              target=self.target.p, target_vel=self.target.v)
+            self.counts["truth_rows"] += 1
+        if k >= 0 and k % LOG_EVERY == 0:  # the vehicles' track goes on while lingering after the end
             alt0 = self.cfg["altitude_m"]
             for i, v in enumerate(self.vehicles):
                 p, u, _ = v.truth
@@ -255,7 +257,6 @@ class World:
                 tr["v_up"].append(float(-u[2]))
                 tr["mode"].append(getattr(v, "mode", None))
                 tr["armed"].append(bool(getattr(v, "armed", False)))
-            self.counts["truth_rows"] += 1
         # physics over the next period(s)
         h = DT * steps
         w = self.rng_acc.standard_normal((n, 2)) * (self.noise["accel_sigma"] * math.sqrt(SIM_DT / h))

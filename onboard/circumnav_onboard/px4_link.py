@@ -358,11 +358,12 @@ class Px4Link:
         return self.last_setpoint_t is not None and now - self.last_setpoint_t <= STREAM_GAP_S
 
     def send_setpoint(self, v_enu, a_enu=None, psi_enu=None, z_enu=None,
-                      now: float | None = None) -> bool:
+                      now: float | None = None, xy_enu=None) -> bool:
         """SET_POSITION_TARGET_LOCAL_NED (MAV_FRAME_LOCAL_NED) with the mask from
         :func:`type_mask_for`: horizontal velocity v_enu[:2] (+ acceleration feed-forward
         a_enu[:2] if given); z position z_enu (m, up) if given, else the vertical velocity
-        v_enu[2] (0 if v_enu has 2 components); the yaw angle psi_enu (ENU) if given.
+        v_enu[2] (0 if v_enu has 2 components); the yaw angle psi_enu (ENU) if given; the
+        horizontal position xy_enu (m, ENU, the autopilot's local frame) if given.
 
         Returns False, sending nothing, if any given value is not finite (counted in
         ``refused_non_finite``), has a wrong shape (``refused_bad_input``), or there is
@@ -373,13 +374,15 @@ class Px4Link:
             a = None if a_enu is None else np.asarray(a_enu, dtype=np.float64).reshape(-1)
             psi = None if psi_enu is None else float(psi_enu)
             z = None if z_enu is None else float(z_enu)
+            xy = None if xy_enu is None else np.asarray(xy_enu, dtype=np.float64).reshape(-1)
         except (TypeError, ValueError):
             self.refused_bad_input += 1
             return False
-        if v.size not in (2, 3) or (a is not None and a.size not in (2, 3)):
+        if v.size not in (2, 3) or (a is not None and a.size not in (2, 3)) or (xy is not None and xy.size != 2):
             self.refused_bad_input += 1
             return False
-        values = list(v) + ([] if a is None else list(a)) + [x for x in (psi, z) if x is not None]
+        values = list(v) + ([] if a is None else list(a)) + ([] if xy is None else list(xy))
+        values += [x for x in (psi, z) if x is not None]
         if not all(_finite_f32(float(x)) for x in values):
             self.refused_non_finite += 1
             return False
@@ -389,17 +392,20 @@ class Px4Link:
         an, ae = (0.0, 0.0) if a is None else (float(a[1]), float(a[0]))
         zd = 0.0 if z is None else -z
         yaw = 0.0 if psi is None else float(yaw_enu_to_ned(psi))
-        mask = type_mask_for(z_position=z is not None, acceleration=a is not None, yaw=psi is not None)
+        mask = type_mask_for(z_position=z is not None, acceleration=a is not None, yaw=psi is not None,
+                             xy_position=xy is not None)
+        xn, xe = (0.0, 0.0) if xy is None else (float(xy[1]), float(xy[0]))
         if z is not None:
             vd = 0.0  # ignored by the mask
         ok = self._send(self.conn.mav.set_position_target_local_ned_send, self._boot_ms(now),
                         self.target_system, self.target_component, mavlink.MAV_FRAME_LOCAL_NED, mask,
-                        0.0, 0.0, zd, vn, ve, vd, an, ae, 0.0, yaw, 0.0)
+                        xn, xe, zd, vn, ve, vd, an, ae, 0.0, yaw, 0.0)
         if ok:
             self.note_setpoint_sent(now)
         return ok
 
     def hold_setpoint(self, now: float | None = None, z_enu: float | None = None,
-                      psi_enu: float | None = None) -> bool:
-        """Zero horizontal velocity and acceleration; z position z_enu if given, else vz = 0."""
-        return self.send_setpoint(np.zeros(3), np.zeros(2), psi_enu=psi_enu, z_enu=z_enu, now=now)
+                      psi_enu: float | None = None, xy_enu=None) -> bool:
+        """Zero horizontal velocity and acceleration; z position z_enu if given, else vz = 0; the
+        horizontal position xy_enu too if given."""
+        return self.send_setpoint(np.zeros(3), np.zeros(2), psi_enu=psi_enu, z_enu=z_enu, now=now, xy_enu=xy_enu)

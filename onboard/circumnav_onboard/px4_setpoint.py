@@ -32,10 +32,13 @@ TYPE_MASK_VEL_XY_POS_Z_NO_ACC = TYPE_MASK_VEL_ACC_XY_POS_Z | _AX | _AY
 TYPE_MASK_VEL_XY_VEL_Z_NO_ACC = TYPE_MASK_VEL_ACC_XY_VEL_Z | _AX | _AY
 
 
-def type_mask_for(*, z_position: bool, acceleration: bool, yaw: bool) -> int:
-    """The type_mask :meth:`Px4Link.send_setpoint` uses for this combination."""
+def type_mask_for(*, z_position: bool, acceleration: bool, yaw: bool, xy_position: bool = False) -> int:
+    """The type_mask :meth:`Px4Link.send_setpoint` uses for this combination (``xy_position``:
+    the x, y positions used too, e.g. holding the launch point before the formation starts)."""
     if z_position:
         m = TYPE_MASK_VEL_ACC_XY_POS_Z if acceleration else TYPE_MASK_VEL_XY_POS_Z_NO_ACC
     else:
         m = TYPE_MASK_VEL_ACC_XY_VEL_Z if acceleration else TYPE_MASK_VEL_XY_VEL_Z_NO_ACC
+    if xy_position:
+        m &= ~(_X | _Y)
     return m if yaw else m | TYPE_MASK_YAW_IGNORE

@@ -89,27 +89,12 @@ from .agent_core import (FORMATION, HOLD, MEAS, SEARCH, AgentCore, Command, _f64
                          _vectors, link_schema)
 from .artifacts import Artifacts, load_artifacts
 from .runtime_config import FAULT_HOOKS, FailsafeConfig, RuntimeConfig  # noqa: F401
+from .runtime_stats import _pct, _realtime  # noqa: F401 - _realtime importable from here (bench)
 
 __all__ = ["FailsafeConfig", "RuntimeConfig", "AgentCore", "Command", "Runtime", "link_schema", "main"]
 
 
 V_REF_MAX_DEV = 1.0  # m/s: the velocity setpoint stays this close to the measured velocity
-
-
-def _pct(xs, q):
-    return float(np.percentile(xs, q)) if len(xs) else float("nan")
-
-
-def _realtime(priority):
-    """SCHED_FIFO at ``priority`` for this process (Linux; needs CAP_SYS_NICE or root):
-    (scheduler description, None) or ("SCHED_OTHER", why not)."""
-    if priority is None:
-        return "SCHED_OTHER", None
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
-        return f"SCHED_FIFO {int(priority)}", None
-    except (AttributeError, OSError, PermissionError) as e:
-        return "SCHED_OTHER", f"SCHED_FIFO {priority} refused ({e}); running with the default scheduler"
 
 
 class Runtime:
@@ -184,6 +169,7 @@ class Runtime:
         self._hb_mode_prev = None
         self._exit_logged = 0
         self._v_ref = None  # the integrated velocity setpoint (ENU, m/s) while in formation
+        self._launch_xy = None  # where the vehicle stood at the first fresh position (local ENU)
 
     # -- io ----------------------------------------------------------------------------------
     def _drain(self, now, tick):
@@ -254,10 +240,17 @@ class Runtime:
         z = self.cfg.altitude_m if fresh_pos else None
         if cmd is None or cmd.mode != FORMATION or self.mode_exit.state != "idle":
             psi = None if cmd is None or not math.isfinite(cmd.psi_sp) else cmd.psi_sp
-            if cmd is None and self.core.state_f is None and self.cfg.launch_yaw is not None:
-                psi = float(self.cfg.launch_yaw)  # before t0: turn to the surveyed launch heading
+            xy = None
+            if cmd is None and self.core.state_f is None:  # before t0
+                if self.cfg.launch_yaw is not None:
+                    psi = float(self.cfg.launch_yaw)  # turn to the surveyed launch heading
+                if fresh_pos and self._launch_xy is None and np.all(np.isfinite(tel.pos_enu[:2])):
+                    self._launch_xy = tel.pos_enu[:2].copy()
+                # hold the launch point: the relative filters start from the surveyed launch
+                # layout at t0 (PX4 drifted 0.3-1.8 m in the takeoff with a velocity-only hold)
+                xy = self._launch_xy if fresh_pos else None
             self._v_ref = None
-            self.px4.hold_setpoint(now, z_enu=z, psi_enu=psi)
+            self.px4.hold_setpoint(now, z_enu=z, psi_enu=psi, xy_enu=xy)
             return
         # the velocity setpoint integrates the commanded acceleration (v_ref += u dt, kept within
         # V_REF_MAX_DEV of the measured velocity), with u as feed-forward: a consistent trajectory.
@@ -377,7 +370,10 @@ class Runtime:
         fresh_pos, fresh_att = age_pos <= stale, age_att <= stale
         psi = tel.psi_enu if fresh_att and math.isfinite(tel.psi_enu) else float("nan")
         fresh_att = fresh_att and math.isfinite(psi)
-        pos = tel.pos_enu if fresh_pos else np.full(3, np.nan)
+        # the position now: the last sample moved on by its velocity for its age (telemetry comes
+        # at 50 Hz, the tick at 10 Hz: without this each displacement carries up to 20 ms of motion
+        # too much or too little)
+        pos = tel.pos_enu + tel.vel_enu * min(max(age_pos, 0.0), stale) if fresh_pos else np.full(3, np.nan)
         psi_in = psi if fresh_att else core._last_psi() if core.state_f is not None else 0.0  # stale: the last yaw
         if self._fault("nan_step_input", now):
             psi_in = float("nan")

@@ -2,7 +2,8 @@
 and the same short scenario against the test vehicle, compared event by event.
 
 Scenario (both autopilots): 2 agents, 16 s of formation flight, agent 1's runtime killed
-(SIGKILL) at 4 s (PX4's land detector needs several seconds on the ground before it disarms); the vehicle flies on under its autopilot's offboard-loss failsafe (the
+(SIGKILL) at 4 s; the world then serves the vehicles 14 s past the end (PX4's land detector
+needs several seconds on the ground before it disarms); the vehicle flies on under its autopilot's offboard-loss failsafe (the
 runtime set COM_OBL_RC_ACT = 4: Land). The test vehicle is given a global position
 (``global_position``), as SIH has a simulated GPS, so that Hold is available to both.
 
@@ -21,7 +22,7 @@ import pytest  # noqa: E402
 from circumnav_jax.sitl.orchestration import run_sitl  # noqa: E402
 from circumnav_jax.sitl.px4_sitl import Px4NotFound, find_px4  # noqa: E402
 
-SCENARIO = dict(n_agents=2, duration_s=16.0, fail_slot=1, fail_at_s=4.0, settle_s=3.0)
+SCENARIO = dict(n_agents=2, duration_s=16.0, fail_slot=1, fail_at_s=4.0, settle_s=3.0, linger_s=14.0)
 
 
 _SHARED = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))),
@@ -61,40 +62,39 @@ def _sequence(r, agent):
     return modes
 
 
-def test_px4_flies_and_its_failsafe_lands_the_failed_vehicle(both):
-    r, _ = both
+def test_px4_failsafe_lands_the_failed_vehicle_and_matches_the_test_vehicle(both):
+    """One test (the two runs are shared; separate tests would be spread over the xdist workers,
+    each starting its own runs).
+
+    Real PX4: both runtimes set its parameters, armed, took off and flew; the failed vehicle
+    was brought down in LAND by PX4's failsafe, never falling, and disarmed. Then the events
+    that matter, from the first armed one on (the modes flown, the failsafe action, the
+    disarm), come in the same order from PX4 and from the test vehicle. The world reads PX4's
+    HEARTBEAT at 1 Hz, so a state shorter than a second (OFFBOARD while disarmed, between the
+    mode request and the arming) may not show; the armed part lasts seconds."""
+    r, r_test = both
     assert r["autopilot"] == "px4" and len(r["px4_instances"]) == 2
-    # both runtimes set PX4's parameters, armed, took off and flew: the handshake became active
     assert all(s is not None and s > 0 for s in r["handshake_seconds"].values()), r["handshake_seconds"]
     assert r["handshake"]["0"] in ("active", "handed_over")  # handed over: Hold at the end
-    # the failed vehicle: PX4's failsafe took it down in LAND, never falling, and disarmed it
     fv = r["failed_vehicle"]
     assert r["failed_agent_mode"] == "LAND", fv
     assert r["failed_agent_controlled"] is True, fv
     assert fv["max_descent_m_s"] < 2.0 and fv["alt_at_failure_m"] > 1.0, fv
-    # the survivor flew in OFFBOARD, armed
-    seq = _sequence(r, 0)
-    assert "mode OFFBOARD armed True" in seq, seq
+    assert fv["came_down"] and fv["disarmed"], fv  # on the ground and disarmed by PX4
 
-
-def test_same_scenario_same_events_on_px4_and_the_test_vehicle(both):
-    """The events that matter (the modes entered, armed, the failsafe action, the disarm) come
-    in the same order from real PX4 and from the test vehicle. After its failsafe landing and
-    disarm PX4 shows OFFBOARD again (its failsafe cleared, the intended mode restored), the
-    test vehicle stays in LAND: the sequences are compared up to the disarm."""
-    r_px4, r_test = both
-
-    def until_disarm(seq):
-        for i, m in enumerate(seq):
-            if m.endswith("armed False") and i > 0 and seq[i - 1].endswith("armed True"):
-                return seq[:i] + ["disarmed"]
-        return seq
+    def armed_story(seq):
+        """From the first armed state to the disarm (collapsed)."""
+        i = next(k for k, m in enumerate(seq) if m.endswith("armed True"))
+        out = []
+        for m in seq[i:]:
+            if m.endswith("armed False"):
+                return out + ["disarmed"]
+            out.append(m)
+        return out
 
     for agent in (0, 1):
-        a, b = until_disarm(_sequence(r_px4, agent)), until_disarm(_sequence(r_test, agent))
+        a, b = armed_story(_sequence(r, agent)), armed_story(_sequence(r_test, agent))
         assert a == b, (agent, a, b)
-    # the failed agent's sequence is the failsafe story: OFFBOARD armed -> LAND armed -> disarmed
-    seq = until_disarm(_sequence(r_px4, 1))
-    i = seq.index("mode OFFBOARD armed True")
-    assert seq[i + 1:] == ["mode LAND armed True", "disarmed"], seq
+    assert armed_story(_sequence(r, 1)) == ["mode OFFBOARD armed True", "mode LAND armed True", "disarmed"]
+    assert armed_story(_sequence(r, 0)) == ["mode OFFBOARD armed True", "mode HOLD armed True"]
     assert r_test["failed_agent_mode"] == "LAND" and r_test["failed_agent_controlled"] is True
