@@ -46,11 +46,12 @@ import numpy as np
 
 __all__ = ["run_sitl", "free_udp_ports", "PX4_SIH_TUNING"]
 
-#: the SIH quadrotor's tuning used with real PX4, set by each runtime with its required
-#: parameters: the horizontal velocity-loop gain raised from PX4's 1.8 (1/s) so that PX4 follows
-#: the runtime's velocity-and-acceleration trajectory closer. Measured, 3 agents, seed 0:
-#: radius error RMS 0.41 -> 0.31 m (40 s runs), 0.60 -> 0.39 m (90 s); PX4 still realises a
-#: commanded acceleration about 0.2 s late (its attitude loop), which no such gain removes.
+#: the SIH quadrotor's set-up used with real PX4, set and confirmed by each runtime with its
+#: required parameters: the horizontal velocity-loop gain raised from PX4's 1.8 (1/s) so that
+#: PX4 follows the runtime's velocity-and-acceleration trajectory closer (90 s runs, radius
+#: RMS 0.60 -> 0.44 m), and the EKF's GPS position noise raised from 0.5 m so that its local
+#: position (the runtime's odometry) wanders less against SIH's truth (10 s drift 0.25 ->
+#: 0.1 m), closer to a VIO's. Measured in docs/results.md ("SITL against real PX4").
 PX4_SIH_TUNING = {"MPC_XY_VEL_P_ACC": 4.0, "EKF2_GPS_P_NOISE": 5.0}
 
 

@@ -202,6 +202,8 @@ class OffboardHandshake:
     def _step_takeoff(self, link, now):
         if link.t_heartbeat > self._armed_t and (not link.armed or link.vehicle_main_mode != PX4_MAIN_MODE_OFFBOARD):
             self.failsafe_mode = link.vehicle_mode
+            if link.vehicle_main_mode != PX4_MAIN_MODE_OFFBOARD:
+                self._event(now, "offboard_lost")  # armed and taking off: an offboard loss like any other
             self._fail(now, f"vehicle left OFFBOARD/armed during takeoff (auto-disarm?): mode {link.vehicle_mode}, "
                             f"armed {link.armed}")
             return self.state

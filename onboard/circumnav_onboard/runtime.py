@@ -56,9 +56,8 @@ Failsafes (each logged to the flight log and ``events`` with a reason, on entry 
 * a stale position also makes the setpoint velocity-only (no z position field: see _send);
 * ``neighbour_lost`` / ``neighbour_back``: the link's timeout (the step's own liveness
   re-derives N and G from the same silence);
-* SIGINT/SIGTERM -> a vehicle still flown by the runtime is sent to Hold (Land if refused);
-  one in PX4's own failsafe is left alone; write the statistics, close the log: a clean stop.
-* ``vehicle_mode``: every change of PX4's mode or armed flag seen in its HEARTBEAT.
+* SIGINT/SIGTERM -> a vehicle still flown by the runtime: Hold (Land if refused); one in PX4's
+  failsafe is left alone; statistics written, log closed. (``vehicle_mode``: PX4's mode changes.)
 
 No exception escapes a step: a failure inside a tick is logged as ``tick_error`` and
 treated as a non-finite output.
@@ -155,6 +154,7 @@ class Runtime:
             params[name] = (value, px4_mod.mavlink.MAV_PARAM_TYPE_INT32 if isinstance(value, int)
                             else px4_mod.mavlink.MAV_PARAM_TYPE_REAL32)
         self.handshake = px4_mod.OffboardHandshake(self.px4, params=params, takeoff_alt_m=cfg.altitude_m)
+        self._loss_t = float(params.get("COM_OF_LOSS_T", (1.0,))[0])
         self.mode_exit = px4_mod.ModeExit(self.px4)
         self.streaming = True  # False once the runtime has handed the vehicle to PX4 for good
         self.stop_reason = None
@@ -231,10 +231,18 @@ class Runtime:
         return w is not None and self.core.t_started is not None and w[0] <= t - self.core.t_started < w[1]
 
     def _send(self, now, cmd: Command | None, fresh_pos: bool = True):
-        """This period's setpoint. The z position field only while the position is fresh: PX4
-        takes a z position as a position setpoint and drops OFFBOARD without a valid horizontal
-        position estimate, so a VIO dropout gets a velocity-only hold (vz = 0) instead."""
+        """This period's setpoint. Position fields only while the position is fresh (PX4 drops
+        OFFBOARD for one without a valid position estimate): a VIO dropout gets vz = 0 instead."""
         if not self.streaming or self._fault("mute_setpoints", now):
+            return
+        lk = self.px4
+        if (self.handshake.state == "active" and lk.last_setpoint_t is not None
+                and now - lk.last_setpoint_t > 0.9 * self._loss_t):
+            # own stream broken ~COM_OF_LOSS_T: PX4's failsafe ran; it would re-enter OFFBOARD 0.2 s after the next
+            # setpoint, before its 1 Hz HEARTBEAT tells us
+            why = f"no setpoint sent for {now - lk.last_setpoint_t:.2f} s (COM_OF_LOSS_T {self._loss_t:g} s)"
+            self.core._set(now, "offboard_lost", True, why + ": PX4's offboard-loss failsafe")
+            self._stop_streaming(now, why + ": no re-engagement")
             return
         tel = self.px4.telemetry
         z = self.cfg.altitude_m if fresh_pos else None
@@ -252,10 +260,8 @@ class Runtime:
             self._v_ref = None
             self.px4.hold_setpoint(now, z_enu=z, psi_enu=psi, xy_enu=xy)
             return
-        # the velocity setpoint integrates the commanded acceleration (v_ref += u dt, kept within
-        # V_REF_MAX_DEV of the measured velocity), with u as feed-forward: a consistent trajectory.
-        # v_now + u dt instead (re-anchored on the measured velocity every period) made PX4 realise
-        # about 0.6 of a step in u (measured on SITL SIH): its velocity loop then fights the feed-forward.
+        # v_sp integrates u (within V_REF_MAX_DEV of the measured velocity), u the feed-forward: v_now + u dt
+        # instead made PX4 realise about 0.6 of a step in u (SITL SIH), its velocity loop fighting the feed-forward
         v_meas = tel.vel_enu[:2]
         v_prev = v_meas if self._v_ref is None or not np.all(np.isfinite(self._v_ref)) else self._v_ref
         v = v_prev + cmd.u * self.art.dt
@@ -370,9 +376,8 @@ class Runtime:
         fresh_pos, fresh_att = age_pos <= stale, age_att <= stale
         psi = tel.psi_enu if fresh_att and math.isfinite(tel.psi_enu) else float("nan")
         fresh_att = fresh_att and math.isfinite(psi)
-        # the position now: the last sample moved on by its velocity for its age (telemetry comes
-        # at 50 Hz, the tick at 10 Hz: without this each displacement carries up to 20 ms of motion
-        # too much or too little)
+        # the position now: the 50 Hz sample moved on by its velocity for its age (else each displacement
+        # carries up to 20 ms of motion too much or too little)
         pos = tel.pos_enu + tel.vel_enu * min(max(age_pos, 0.0), stale) if fresh_pos else np.full(3, np.nan)
         psi_in = psi if fresh_att else core._last_psi() if core.state_f is not None else 0.0  # stale: the last yaw
         if self._fault("nan_step_input", now):
