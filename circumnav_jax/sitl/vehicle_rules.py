@@ -54,6 +54,8 @@ from circumnav_onboard.px4 import (
     PX4_MAIN_MODE_AUTO,
     PX4_MAIN_MODE_OFFBOARD,
     PX4_MAIN_MODE_POSCTL,
+    decode_param,  # the companion's own bytewise encoding, so both ends agree by construction
+    encode_param,
     mavlink,
 )
 
@@ -78,20 +80,6 @@ _NAMES = list(PARAMS)
 RESUME_S = 0.2  # offboard available this long after a failsafe: back to OFFBOARD
 _OBL_NAMES = {0: "Position mode", 1: "Altitude mode", 2: "Manual", 3: "Return", 4: "Land", 5: "Hold",
               6: "Terminate", 7: "Disarm"}
-
-
-def encode_param(value, ptype: int) -> float:
-    """The float32 param_value of a value of this type (INT32 bytewise, as PX4 sends it)."""
-    if ptype == INT32:
-        return struct.unpack("<f", struct.pack("<i", int(value)))[0]
-    return float(value)
-
-
-def decode_param(param_value: float, ptype: int):
-    """The value of a param_value of this type (int for INT32, decoded bytewise; else float)."""
-    if ptype == INT32:
-        return struct.unpack("<i", struct.pack("<f", float(param_value)))[0]
-    return float(param_value)
 
 
 def _checked(name: str, value):
