@@ -30,11 +30,14 @@ def _print_json(obj) -> None:
 
 def _study(name: str, trials: int, seed: int, out: str | None, quick: bool = False,
            chunk_size: int | None = None, float32: bool = False, quiet: bool = False,
-           target_filter: str | None = None, tuned: str | None = None) -> dict:
+           target_filter: str | None = None, tuned: str | None = None, data: str | None = None,
+           experiment: str | None = None, noise: str | None = None) -> dict:
     import numpy as np
 
     from circumnav_jax.sim.scenario import default_params
 
+    if name != "real-uwb" and (data is not None or experiment is not None or noise is not None):
+        raise ValueError(f"--data, --experiment and --noise apply to the real-uwb study only, not {name}")
     params = base = default_params(np.float32 if float32 else np.float64)
     adjust = None
     if tuned is not None:  # a tuned-parameter file: filter values for every study, gains for the closed loop
@@ -65,19 +68,41 @@ def _study(name: str, trials: int, seed: int, out: str | None, quick: bool = Fal
     if name == "real-uwb":
         from circumnav_jax.studies import real_uwb as ru
 
-        cfg = ru.StudyConfig(seeds=trials, seed=seed, chunk_size=chunk_size or 50)  # trials = VIO-noise seeds
-        return ru.main_summary(ru.run(cfg, out_dir=out, params=params))
+        # trials = VIO-noise seeds; --quick uses the a-priori noise (the full run fits it)
+        cfg = ru.StudyConfig(seeds=trials, seed=seed, chunk_size=chunk_size or 50, data_dir=data,
+                             experiment=experiment or ru.StudyConfig().experiment,
+                             noise=noise or ("prior" if quick else "fitted"))
+        return ru.main_summary(ru.run(cfg, out_dir=out, params=params, progress=not quiet))
     raise ValueError(f"unknown study {name!r}; available: {', '.join(STUDIES)}")
 
 
 def cmd_study(args) -> int:
     configure(args.float32)
     s = _study(args.name, args.trials, args.seed, args.out, chunk_size=args.chunk_size, float32=args.float32,
-               quiet=args.json, target_filter=args.target_filter, tuned=args.params)
+               quiet=args.json, target_filter=args.target_filter, tuned=args.params, data=args.data,
+               experiment=args.experiment, noise=args.noise)
     if args.json:
         _print_json(s)
     else:
         _print_human(args.name, s, args.out)
+    return 0
+
+
+def cmd_fit_noise(args) -> int:
+    configure(args.float32)
+    from circumnav_jax.studies.real_uwb.fit_command import fit_experiment
+
+    from circumnav_jax.studies.real_uwb.setup import METHODS
+
+    methods = tuple(m.strip() for m in args.methods.split(",") if m.strip()) if args.methods else METHODS
+    doc = fit_experiment(args.data, args.experiment, steps=args.steps, seeds=args.seeds, seed=args.seed,
+                         float32=args.float32, out=args.out, progress=not args.json, methods=methods)
+    if args.json:
+        _print_json(doc)
+    else:
+        for m, fields in doc["fitted"].items():
+            print(f"{m:22s} " + ", ".join(f"{f} {v:.3g}" for f, v in fields.items()))
+        print(f"fitted noise: {args.out}")
     return 0
 
 
@@ -101,6 +126,9 @@ def _print_human(name, s, out):
               f"min separation {s['min_separation']:.2f} m, success {100 * s['success_rate']:.1f} %")
         for n, v in s["per_n"].items():
             print(f"  N = {n}: spacing error {v['spacing_err_deg']:.1f} deg, radius RMS {v['radius_rms']:.3f} m")
+    if "dead_reckoning" in s:
+        d = s["dead_reckoning"]
+        print(f"{'dead reckoning':22s} {d['whole']:8.3f} {d['steady']:8.3f}   (noise: {s['design']['noise']})")
     if "fixed_period_usable_updates" in s:  # real-uwb: per drone pair, RMSE whole run / steady
         for pair, v in s["pairs"].items():
             print(f"  {pair}: " + ", ".join(f"{m} {v['rmse'][m]:.2f}/{v['rmse_steady'][m]:.2f}" for m in v["rmse"]))

@@ -3,6 +3,8 @@
   circumnav study relative-localization --trials M --seed S --out DIR [--json]
   circumnav study dkf-occlusion --trials M --seed S --out DIR [--json]
   circumnav study circumnavigation --trials M --seed S --out DIR [--json]
+  circumnav study real-uwb --trials SEEDS [--data DIR --experiment NAME] [--noise fitted|prior|FILE] [--json]
+  circumnav fit-noise [--data DIR --experiment NAME] [--steps N] [--out noise.json] [--json]
   circumnav sweep relative-localization --param a=0.01:0.5:20 --param vio_sigma=0.005,0.01 --trials M --out STORE [--json]
   circumnav sweep dkf-occlusion --param epsilon=0.1,0.5,0.9 --param occlusion_fraction=0.1:0.3:5 --trials M --out STORE
   circumnav sweep circumnavigation --param kp=0.5,1.5 --param kv=0.5,1.5 --trials M --out STORE [--steps T]
@@ -28,6 +30,7 @@ from circumnav_jax.cli.commands import (
     cmd_replay,
     cmd_reproduce,
     cmd_sitl,
+    cmd_fit_noise,
     cmd_study,
     cmd_sweep,
     cmd_tune,
@@ -52,7 +55,26 @@ def build_parser() -> argparse.ArgumentParser:
                    help="circumnavigation: the agents' target filter (default ci_dkf; event_dkf is the paper's literal update)")
     s.add_argument("--params", default=None, metavar="TUNED_JSON",
                    help="run with the values of a tuned-parameter file from `circumnav tune`")
+    s.add_argument("--data", default=None, metavar="DIR",
+                   help="real-uwb: a data folder in the MILUV layout (default $CIRCUMNAV_MILUV_DIR or the shipped sample)")
+    s.add_argument("--experiment", default=None, metavar="NAME", help="real-uwb: the experiment folder inside --data")
+    s.add_argument("--noise", default=None, metavar="fitted|prior|NOISE_JSON",
+                   help="real-uwb: the filters' noise: fitted by maximum likelihood on the other pairs (default), "
+                        "the a-priori values, or a file from `circumnav fit-noise`")
     s.set_defaults(func=cmd_study)
+
+    fn = sub.add_parser("fit-noise", help="fit the relative filters' noise to a real UWB recording (maximum likelihood)")
+    fn.add_argument("--data", default=None, metavar="DIR", help="a data folder in the MILUV layout (default: the shipped sample)")
+    fn.add_argument("--experiment", default=None, metavar="NAME", help="the experiment folder inside --data")
+    fn.add_argument("--steps", type=_positive_int, default=120, help="optax (Adam) steps per filter")
+    fn.add_argument("--seeds", type=_positive_int, default=2, help="VIO-noise draws the likelihood averages over")
+    fn.add_argument("--seed", type=int, default=0)
+    fn.add_argument("--methods", default=None, metavar="M1,M2",
+                    help="the filters to fit (default all: rls, kf, modified_kf, bias_compensated_kf, range_ekf)")
+    fn.add_argument("--out", default="noise.json", help="the fitted-noise file (for `study real-uwb --noise FILE`)")
+    fn.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    fn.add_argument("--float32", action="store_true", help="run in float32 (default float64)")
+    fn.set_defaults(func=cmd_fit_noise)
 
     r = sub.add_parser("reproduce", help="run every study and write the reproduction report")
     r.add_argument("--quick", action="store_true", help="small trial counts (about a minute)")

@@ -1,7 +1,8 @@
 """The relative-localization filters by name, and running one over a measurement sequence.
 
 Names are the keys the studies, CLI and JSON use: ``rls``, ``kf``, ``modified_kf``,
-``bias_compensated_kf``.
+``bias_compensated_kf``; the VIO-clock forms (a range at any rate:
+:mod:`~circumnav_jax.estimation.vio_clock_kf`) add ``range_ekf``.
 """
 
 from __future__ import annotations
@@ -11,9 +12,13 @@ from typing import Callable
 import jax
 
 from circumnav_jax.estimation.relative_kf import RelativeFilter, bias_compensated_kf, classical_kf, modified_kf
+from circumnav_jax.estimation.range_ekf import range_ekf
 from circumnav_jax.estimation.rls import rls
+from circumnav_jax.estimation.vio_clock_kf import EventFilter, event_bias_compensated_kf, event_kf, event_modified_kf
+from circumnav_jax.estimation.vio_clock_rls import event_rls
 
-__all__ = ["FILTERS", "METHODS", "make_filter", "run_filter", "run_filter_batch"]
+__all__ = ["FILTERS", "METHODS", "EVENT_FILTERS", "EVENT_METHODS", "make_filter", "make_event_filter", "run_filter",
+           "run_filter_batch"]
 
 FILTERS: dict[str, Callable[..., RelativeFilter]] = {
     "rls": rls,
@@ -22,6 +27,15 @@ FILTERS: dict[str, Callable[..., RelativeFilter]] = {
     "bias_compensated_kf": bias_compensated_kf,
 }
 METHODS = tuple(FILTERS)
+
+EVENT_FILTERS: dict[str, Callable[[], EventFilter]] = {
+    "rls": event_rls,
+    "kf": event_kf,
+    "modified_kf": event_modified_kf,
+    "bias_compensated_kf": event_bias_compensated_kf,
+    "range_ekf": range_ekf,
+}
+EVENT_METHODS = tuple(EVENT_FILTERS)
 
 
 def make_filter(name: str, dt: float) -> RelativeFilter:
@@ -39,6 +53,18 @@ def make_filter(name: str, dt: float) -> RelativeFilter:
         return FILTERS[name](dt)
     except KeyError:
         raise ValueError(f"unknown relative filter {name!r}; choose from {list(FILTERS)}") from None
+
+
+def make_event_filter(name: str) -> EventFilter:
+    """The VIO-clock filter ``EVENT_FILTERS[name]()`` (one of :data:`EVENT_METHODS`).
+
+    Raises:
+      ValueError: unknown name.
+    """
+    try:
+        return EVENT_FILTERS[name]()
+    except KeyError:
+        raise ValueError(f"unknown VIO-clock filter {name!r}; choose from {list(EVENT_FILTERS)}") from None
 
 
 def run_filter(filt: RelativeFilter, params, inputs, record: Callable | None = None, extra=None):

@@ -1,6 +1,7 @@
 """The MILUV loader (on the shipped files and on broken copies) and the real-uwb study."""
 
 import csv
+import json
 import math
 import os
 import shutil
@@ -164,29 +165,39 @@ def test_center_range_inverts_lever_geometry():
 
 # ---- the study at small size ------------------------------------------------------------------------
 
+METHODS = {"kf", "modified_kf", "bias_compensated_kf", "rls", "range_ekf"}
+
+
 @pytest.fixture(scope="module")
 def study(tmp_path_factory):
+    """3 VIO seeds, the a-priori noise (the noise fit is tested on its own below: it costs minutes)."""
     from circumnav_jax.studies import real_uwb as ru
 
     out = tmp_path_factory.mktemp("real_uwb")
-    return ru.run(ru.StudyConfig(seeds=3), out_dir=str(out)), out
+    return ru.run(ru.StudyConfig(seeds=3, noise="prior"), out_dir=str(out), progress=False), out
 
 
 def test_study_outputs(study):
     s, out = study
-    methods = {"kf", "modified_kf", "bias_compensated_kf", "rls"}
-    assert set(s["rmse"]) == methods and s["seconds"] > 0
+    assert set(s["rmse"]) == METHODS and set(s["rmse_steady"]) == METHODS and s["seconds"] > 0
+    for k in ("rmse_ci", "rmse_steady_ci"):
+        assert set(s[k]) == METHODS
+        for m in METHODS:
+            lo, hi = s[k][m]
+            assert lo <= s[k.replace("_ci", "")][m] <= hi, (k, m)
+    assert set(s["dead_reckoning"]) == {"whole", "steady"}
     assert set(s["pairs"]) == {"ifo001-ifo002", "ifo001-ifo003", "ifo002-ifo003"}
     for nm, p in s["pairs"].items():
-        for m in methods:
+        for m in METHODS:
             assert math.isfinite(p["rmse"][m]) and math.isfinite(p["rmse_steady"][m]), (nm, m)
-            lo, hi = p[m]["rmse_ci"]
-            assert lo <= p["rmse"][m] <= hi
+            assert p[m]["updates"] > 10, (nm, m)  # the real ranges are taken (about 40 per pair)
+        assert p["started_share"] == 1.0 and 0 < p["start_s"] < 40, nm
     for vn, v in s["variants"].items():
-        assert all(math.isfinite(v["rmse"][m]) for m in methods), vn
-    for f in ("report.md", "results.json", "error_vs_time.png", "range_error_hist.png",
-              "xy_estimates_ifo001-ifo002.png"):
+        assert all(math.isfinite(v["rmse"][m]) for m in METHODS), vn
+    assert s["design"]["noise"] == "prior"
+    for f in ("report.md", "results.json", "range_error_hist.png"):
         assert (out / f).is_file(), f
+    assert len([f for f in s["figures"] if f.endswith(".png")]) >= 4
     assert "Discussion" in (out / "report.md").read_text()
     # the real ranges' statistics (PROVENANCE.md: robust sigma 0.09-0.13 m, 2.5-5 % above 0.5 m)
     r = s["range_error"]["all"]
@@ -195,28 +206,100 @@ def test_study_outputs(study):
 
 
 def test_study_bounds(study):
-    """Checks that can fail, each with its physical reason.
+    """Checks that can fail, each with its physical reason (measured margins in brackets).
 
-    * perfect data (gt ranges, no VIO noise, true lever direction): RLS's regression
-      y_k = p_{k-1}'delta_k is then exact, so its steady error is only what the geometry
-      chain (time base, quaternions, lever arms, planar height, pairing, sign of p_ij)
-      leaves: below 0.1 m for every pair.
-    * ranges every 0.1 s on the real trajectories (the filters' design rate): every filter
-      must beat dead-reckoned VIO from xhat_0 = 0, whose error is the initial distance
-      (2-4 m) plus drift.
-    * on the real ranges RLS (the one method whose model holds at ~1 s steps) beats
-      dead-reckoned VIO in every pair.
-    * a fixed 0.1 s period with NaN ranges would update almost never (the design reason
-      for event-driven steps).
+    * perfect data (gt ranges, no VIO noise): RLS's regression and the range EKF's model are
+      then exact, so their steady error is only what the geometry chain (time base,
+      quaternions, lever arms, planar height, pairing, sign of p_ij) leaves: below 0.1 m
+      for every pair [0.01-0.02]; the KFs keep a one-VIO-step lag: below 0.2 m [0.07-0.09].
+    * on the real ranges every filter is at most a third of dead reckoning after 30 s (the
+      issue's bound) [0.18-0.30 against 3.07 / 3].
+    * the grid-posterior start beats the paper's x_hat_0 = 0 in the steady part for every
+      filter (x_hat_0 = 0 spends the unobservable first seconds pulled to a wrong point)
+      [0.18-0.30 against 0.38-0.44], and the lever arms in the model beat ignoring them
+      (the tags sit up to 0.45 m apart) [against 0.36-0.44].
     """
     s, _ = study
     perfect = s["variants"]["perfect_data"]["per_pair_rmse_steady"]
-    dense = s["variants"]["dense_gaussian_ranges"]["per_pair_rmse_steady"]
-    for nm, p in s["pairs"].items():
-        assert perfect[nm]["rls"] < 0.1, nm
-        vio = p["vio_only"]["rmse_steady"]
-        for m in ("kf", "modified_kf", "bias_compensated_kf", "rls"):
-            assert dense[nm][m] < vio, (nm, m, dense[nm][m], vio)
-        assert p["rls"]["rmse_steady"] < vio, nm
-        fp = s["fixed_period_usable_updates"][nm]
-        assert fp["usable_updates"] <= 5 < fp["event_driven_updates"]
+    for nm in s["pairs"]:
+        assert perfect[nm]["rls"] < 0.1 and perfect[nm]["range_ekf"] < 0.1, nm
+        assert all(perfect[nm][m] < 0.2 for m in ("kf", "modified_kf", "bias_compensated_kf")), nm
+    dr = s["dead_reckoning"]["steady"]
+    var = s["variants"]
+    for m in METHODS:
+        assert s["rmse_steady"][m] <= dr / 3, (m, s["rmse_steady"][m], dr)
+        assert s["rmse_steady"][m] < var["paper_start"]["rmse_steady"][m], m
+        assert s["rmse_steady"][m] < var["lever_ignored"]["rmse_steady"][m], m
+
+
+def test_study_other_experiment_and_bad_folders(tmp_path):
+    """Any experiment folder in the MILUV layout: a copy under another name runs; a missing
+    experiment or file is one clear error naming it."""
+    from circumnav_jax.studies import real_uwb as ru
+
+    data = _copy_data(tmp_path)
+    os.rename(data / EXP, data / "my_flight")
+    s = ru.run(ru.StudyConfig(seeds=1, noise="prior", variants=False, data_dir=str(data), experiment="my_flight"),
+               progress=False)
+    assert s["experiment"] == "my_flight" and set(s["rmse"]) == METHODS
+    with pytest.raises(miluv.MiluvDataError, match="no_such_flight"):
+        ru.run(ru.StudyConfig(seeds=1, noise="prior", data_dir=str(data), experiment="no_such_flight"), progress=False)
+    os.remove(data / "my_flight" / "ifo002" / "mocap.csv")
+    with pytest.raises(miluv.MiluvDataError, match="mocap.csv"):
+        ru.run(ru.StudyConfig(seeds=1, noise="prior", data_dir=str(data), experiment="my_flight"), progress=False)
+
+
+def test_noise_fit_recovers_the_vio_noise_and_writes_a_usable_file(tmp_path):
+    """The maximum-likelihood fit, started from a VIO noise 10x too large (Sigma*_xi, the
+    velocity rows' variance, 2e-3 instead of the simulated 2 vio_sigma^2 = 2e-4), moves it
+    toward the truth and lowers the training loss (-log-likelihood per step); the fit-noise
+    file it writes is read back by the study. The KF's xi rows see the VIO displacement
+    directly, which makes Sigma*_xi the one field whose true value is known here."""
+    import jax
+    import jax.numpy as jnp
+
+    from circumnav_jax.studies.real_uwb import noise_fit
+    from circumnav_jax.studies.real_uwb.data import prepare
+    from circumnav_jax.studies.real_uwb.setup import INIT_PARAMS, prior_event_params
+
+    exp = miluv.load_experiment()
+    names, arrays, times, p_agents, _ = prepare(exp)
+    jarr = jax.tree_util.tree_map(jnp.asarray, arrays)
+    prior = prior_event_params(0.01)
+    base = prior["modified_kf"]
+    base = base._replace(rel=base.rel._replace(sigma_star=np.array([0.01, 2e-3, 2e-3])))
+    keys = jax.vmap(lambda s: jax.random.fold_in(jax.random.PRNGKey(5), s))(jnp.arange(1))
+    fitted, hist, _ = noise_fit.fit_noise("modified_kf", base, jarr, jnp.asarray(times), jnp.asarray(p_agents), keys,
+                                          INIT_PARAMS, (0.01, 0.0), np.ones((1, 3), bool), steps=30,
+                                          learning_rate=0.1, k_init=int(arrays.ev_valid.sum(1).max()))
+    assert hist[-1][0] < hist[0][0]
+    xi = float(fitted["sigma_star_xi"][0])
+    assert 2e-4 / 3 < xi < 2e-3 / 3, xi  # moved by more than 3x toward 2e-4 (30 steps of 0.1 in log space)
+    path = tmp_path / "noise.json"
+    path.write_text(json.dumps({"fitted": noise_fit.params_to_json({"modified_kf": fitted})}))
+    ep = noise_fit.params_from_json(str(path), prior)
+    assert float(ep["modified_kf"].rel.sigma_star[1]) == pytest.approx(xi)
+    assert ep["kf"] is prior["kf"]
+    path.write_text(json.dumps({"fitted": {"modified_kf": {"sigma_range": -1.0}}}))
+    with pytest.raises(ValueError, match="sigma_range must be a positive number"):
+        noise_fit.params_from_json(str(path), prior)
+    path.write_text(json.dumps({"fitted": {"ukf": {}}}))
+    with pytest.raises(ValueError, match="unknown method 'ukf'"):
+        noise_fit.params_from_json(str(path), prior)
+
+
+def test_fit_noise_command(tmp_path, capsys):
+    """`circumnav fit-noise` on one method: a JSON file with the fitted fields, and `study
+    real-uwb --noise FILE` accepts it; a bad method name is one clear error (exit 2)."""
+    from circumnav_jax.cli import main as cli
+
+    out = tmp_path / "noise.json"
+    assert cli.main(["fit-noise", "--methods", "range_ekf", "--steps", "3", "--seeds", "1", "--out", str(out),
+                     "--json"]) == 0
+    doc = json.loads(out.read_text())
+    assert set(doc["fitted"]) == {"range_ekf"} and doc["fitted"]["range_ekf"]["sigma_range"] > 0
+    assert json.loads(capsys.readouterr().out)["experiment"] == EXP
+    assert cli.main(["fit-noise", "--methods", "ukf", "--steps", "1"]) == 2
+    assert "unknown method(s) ukf" in capsys.readouterr().err
+    assert cli.main(["study", "relative-localization", "--noise", "prior"]) == 2
+    assert "real-uwb study only" in capsys.readouterr().err

@@ -11,7 +11,7 @@ import numpy as np
 from circumnav_jax.datasets import miluv
 from circumnav_jax.studies.real_uwb.setup import RHO_MIN
 
-__all__ = ["PairArrays", "prepare", "dense_arrays", "planar_range", "center_range", "range_error_stats",
+__all__ = ["PairArrays", "prepare", "dense_arrays", "planar_range", "center_range", "range_error_stats", "range_statistics",
            "fixed_period_usable_updates", "takeoff_time"]
 
 
@@ -198,3 +198,41 @@ def takeoff_time(mocap: miluv.Mocap, climb_m: float = 0.2) -> float:
     """First time a drone is ``climb_m`` above its initial height (motion capture)."""
     up = np.nonzero(mocap.position[:, 2] > mocap.position[0, 2] + climb_m)[0]
     return float(mocap.t[up[0]]) if up.size else float("nan")
+
+
+def range_statistics(exp: miluv.Experiment, names, arrays: PairArrays, period: float, outlier_m: float):
+    """The real ranges' statistics per pair and pooled ("all"), and the fixed-period usable
+    updates per pair (no seeds involved)."""
+    rng_stats, usable = {}, {}
+    rho_all, rho_gt_all, e_all, t_all, disp_all = [], [], [], [], []
+    for p, nm in enumerate(names):
+        v = arrays.ev_valid[p]
+        t, d, gt, h = arrays.ev_t[p][v], arrays.ev_d[p][v], arrays.ev_gt[p][v], arrays.ev_h[p][v]
+        rho = np.sqrt(np.maximum(d * d - h * h, RHO_MIN ** 2))
+        rho_gt = np.sqrt(np.maximum(gt * gt - h * h, RHO_MIN ** 2))
+        rng_stats[nm] = range_error_stats(t, d, gt, rho, rho_gt, outlier_m)
+        rng_stats[nm]["clipped_planar"] = int(np.sum(d * d - h * h < RHO_MIN ** 2))
+        rng_stats[nm]["relative_height_range_m"] = [float(h.min()), float(h.max())]
+        pr = exp.pairs[tuple(nm.split("-"))]
+        rng_stats[nm]["raw_mean"] = float(np.mean(pr.range_raw - pr.gt_range))
+        disp = np.linalg.norm(np.diff(arrays.ev_p_true[p][v], axis=0), axis=-1)  # true |delta*| between ranges
+        rng_stats[nm]["event_displacement_median_m"] = float(np.median(disp))
+        rng_stats[nm]["event_displacement_max_m"] = float(np.max(disp))
+        big = np.nonzero(disp > 2.0)[0]
+        rng_stats[nm]["first_displacement_over_2m_s"] = float(t[big[0] + 1]) if big.size else float("nan")
+        disp_all.append(disp)
+        usable[nm] = fixed_period_usable_updates(t, period)
+        rho_all.append(rho), rho_gt_all.append(rho_gt), e_all.append(d - gt), t_all.append(t)
+    all_e = np.concatenate(e_all)
+    rng_stats["all"] = range_error_stats(np.concatenate(t_all), all_e, np.zeros_like(all_e),
+                                         np.concatenate(rho_all), np.concatenate(rho_gt_all), outlier_m)
+    gaps = np.concatenate([np.diff(t) for t in t_all])
+    rng_stats["all"].update(  # pooled over pairs: per-pair rate and gaps, not the merged series
+        rate_hz=float(np.mean([rng_stats[n]["rate_hz"] for n in names])),
+        duration_s=float(np.mean([rng_stats[n]["duration_s"] for n in names])),
+        median_interval_s=float(np.median(gaps)), max_interval_s=float(np.max(gaps)),
+        clipped_planar=int(sum(rng_stats[n]["clipped_planar"] for n in names)),
+        event_displacement_median_m=float(np.median(np.concatenate(disp_all))),
+        event_displacement_max_m=float(np.max(np.concatenate(disp_all))),
+        first_displacement_over_2m_s=float(np.nanmin([rng_stats[n]["first_displacement_over_2m_s"] for n in names])))
+    return rng_stats, usable
