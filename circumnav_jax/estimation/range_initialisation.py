@@ -12,6 +12,10 @@ suffices, the best estimate is the posterior over the ranges so far:
 * e_k: Student-t (``nu`` degrees of freedom, robust to the long-tailed UWB errors) with
   scale^2 = range_var + drift_var n_k (n_k periods since the first range: the VIO drift
   accumulated since theta's epoch);
+* ranges closer in time than the range errors' decorrelation time are not independent
+  (multipath changes slowly; at 10 Hz the naive product of likelihoods collapses onto a wrong
+  image): each range's log-likelihood is weighted by min(1, (n_k - n_{k-1}) / ``decorrelation``)
+  (periods), so a burst of ranges counts as about one range per decorrelation time;
 * the posterior is evaluated on a ``cells`` x ``cells`` grid centred on -l_0 with half-width
   d_0 + ``margin`` (it holds the first range's ring); its mean and covariance (plus the
   cell's own spread, h^2 / 12 per axis) summarise it.
@@ -48,6 +52,7 @@ class InitParams(NamedTuple):
       margin: () grid half-width beyond the first range (m).
       start_std: () start when sqrt(lambda_max(C)) is below this (m).
       min_ranges: () at least this many ranges before a start.
+      decorrelation: () periods over which range errors count as one (weights above).
       cells: grid cells per axis (static: a Python int).
     """
 
@@ -57,6 +62,7 @@ class InitParams(NamedTuple):
     margin: float | np.ndarray = 1.0
     start_std: float | np.ndarray = 0.3
     min_ranges: float | np.ndarray = 3.0
+    decorrelation: float | np.ndarray = 10.0
     cells: int = 101
 
 
@@ -91,13 +97,16 @@ def grid_posterior(d, s, lever, n, valid, params: InitParams = InitParams()) -> 
     h = 2.0 * w / (G - 1)
     nu = jnp.asarray(params.nu, dtype)
 
+    gap = jnp.concatenate([jnp.full((1,), jnp.inf, dtype), n[1:] - n[:-1]])
+    weight = jnp.clip(gap / params.decorrelation, 0.0, 1.0)
+
     def body(ll, ev):
-        dk, sk, lk, nk, vk = ev
+        dk, sk, lk, nk, vk, wk = ev
         ok = vk & jnp.isfinite(dk)
         rx, ry = cx + sk[0] + lk[0], cy + sk[1] + lk[1]
         r = jnp.where(ok, dk, 0.0) - jnp.sqrt(rx * rx + ry * ry)
         scale2 = params.range_var + params.drift_var * nk
-        ll = ll + jnp.where(ok, -0.5 * (nu + 1.0) * jnp.log1p(r * r / (nu * scale2)), 0.0)
+        ll = ll + jnp.where(ok, -0.5 * wk * (nu + 1.0) * jnp.log1p(r * r / (nu * scale2)), 0.0)
         wts = jnp.exp(ll - jnp.max(ll))
         wts = wts / jnp.sum(wts)
         mx, my = jnp.sum(wts * cx), jnp.sum(wts * cy)
@@ -109,7 +118,7 @@ def grid_posterior(d, s, lever, n, valid, params: InitParams = InitParams()) -> 
         return ll, (jnp.stack([mx, my]), cov, jnp.sqrt(lam))
 
     ll0 = jnp.zeros((G, G), dtype)
-    _, (mean, cov, major) = jax.lax.scan(body, ll0, (d, s, lever, n, valid))
+    _, (mean, cov, major) = jax.lax.scan(body, ll0, (d, s, lever, n, valid, weight))
     count = jnp.cumsum(valid & jnp.isfinite(d))
     ready = valid & (count >= params.min_ranges) & (major < params.start_std)
     first = jnp.cumsum(ready) == 1

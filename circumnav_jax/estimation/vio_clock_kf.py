@@ -32,6 +32,10 @@ These filters step once per VIO sample (any dt) and take a range at any step, or
   prior standard deviation; beyond ``gate`` the row is rejected (flagged in
   ``Info.status``), beyond ``huber`` its variance is inflated by |nu| / (huber sqrt S)
   (Huber's weight). Both infinite by default.
+* minimum baseline: a pseudo-measurement from two ranges dt apart carries information
+  ~ (v dt)^2 / Var(y) along the motion, so at dense rates (10 Hz) the differences of
+  consecutive ranges say almost nothing while their errors pile up; a range less than
+  ``min_baseline`` seconds after the last range taken is skipped (0 by default: every range).
 
 With a range at every step of a fixed dt = period and no lever arms this is exactly the
 filter of :mod:`~circumnav_jax.estimation.relative_kf` (same predict and Joseph update;
@@ -55,11 +59,14 @@ from circumnav_jax.estimation.relative_kf import STATUS_NO_PREVIOUS_RANGE, STATU
 from circumnav_jax.estimation.relative_kf_equations import joseph_update, predict
 from circumnav_jax.numerics import adjoint, smallmat
 
-__all__ = ["STATUS_GATED", "EventParams", "EventInputs", "EventState", "EventInfo", "EventFilter",
+__all__ = ["STATUS_GATED", "STATUS_SHORT_BASELINE", "EventParams", "EventInputs", "EventState", "EventInfo", "EventFilter",
            "event_kf", "event_modified_kf", "event_bias_compensated_kf", "gaussian_loglik"]
 
 STATUS_GATED = 3
 """The range's innovation was beyond the gate: the y row was rejected (the velocity rows ran)."""
+
+STATUS_SHORT_BASELINE = 4
+"""The range came less than ``min_baseline`` after the last range taken: not used (the chain goes on)."""
 
 _LOG_2PI = float(np.log(2.0 * np.pi))
 
@@ -77,6 +84,8 @@ class EventParams(NamedTuple):
       period: () the period (s) the per-step noises of ``rel`` are given for.
       init_p0: () initial position variance (m^2) when a filter is started from a given
         position (:mod:`~circumnav_jax.estimation.range_initialisation` passes its own).
+      min_baseline: () seconds: a range sooner after the last range taken is skipped (module
+        docstring; the KFs and RLS; 0: none).
     """
 
     rel: RelFilterParams = RelFilterParams()
@@ -85,6 +94,7 @@ class EventParams(NamedTuple):
     huber: float | np.ndarray = np.inf
     period: float | np.ndarray = 0.1
     init_p0: float | np.ndarray = 1.0
+    min_baseline: float | np.ndarray = 0.0
 
 
 class EventInputs(NamedTuple):
@@ -228,7 +238,8 @@ def _make(inflate: bool, compensate: bool, paper_lag: bool, name: str) -> EventF
         has_range = jnp.isfinite(d)
         chain = jnp.isfinite(state.d_prev)
         xi_rows = finite_delta & chain
-        y_ok = has_range & finite_delta & chain
+        short = has_range & chain & ((state.n + s) * jnp.asarray(params.period, dtype) < params.min_baseline)
+        y_ok = has_range & finite_delta & chain & ~short
         u_s = jnp.where(finite_u, u, 0.0)
         dl = jnp.where(finite_delta, delta, 0.0)
         d_s = jnp.where(y_ok, d, 1.0)
@@ -294,13 +305,14 @@ def _make(inflate: bool, compensate: bool, paper_lag: bool, name: str) -> EventF
 
         # the chain: a range taken (not gated) starts a new accumulation; a gated range is skipped
         # (the next one pairs with the last good range); a non-finite displacement or lever ends it
-        point = has_range & finite_delta & ~gated
+        point = has_range & finite_delta & ~gated & ~short
         d_prev = jnp.where(point, d, jnp.where(finite_delta, state.d_prev, jnp.nan))
         new = EventState(x=x_new, P=P_new, d_prev=d_prev, k=state.k + s,
                          acc=jnp.where(point, 0.0, acc), n=jnp.where(point, 0.0, state.n + s),
                          lever_prev=jnp.where(point, lever, state.lever_prev))
         status = jnp.where(~finite_delta & has_range, STATUS_NONFINITE_INPUT,
-                           jnp.where(gated, STATUS_GATED, jnp.where(y_row, STATUS_OK, STATUS_NO_PREVIOUS_RANGE)))
+                           jnp.where(gated, STATUS_GATED, jnp.where(
+                               y_row, STATUS_OK, jnp.where(short, STATUS_SHORT_BASELINE, STATUS_NO_PREVIOUS_RANGE))))
         info = EventInfo(innovation=jnp.where(any_row, jnp.stack(innov), 0.0), S=S_arr,
                          nis=jnp.where(any_row, nis, 0.0),
                          loglik=jnp.where(any_row, gaussian_loglik(nis, logdet, rows), 0.0),

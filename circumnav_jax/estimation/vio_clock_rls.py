@@ -11,7 +11,7 @@ for any number of VIO steps between the ranges (with one step and no lever arm i
 t_k of :mod:`~circumnav_jax.estimation.rls`). The forgetting factor applies per period:
 lambda^n for n periods since d_m. Each range is weighted by its relative variance
 w = (Sigma*_0 + sigma_range (d_k^2 + d_m^2)) / Sigma*_0 (1 with sigma_range = 0: today's RLS
-exactly); the gate and Huber weight act on e / sqrt(S) as in the KFs. The estimate is
+exactly); the gate, the Huber weight and the minimum baseline act as in the KFs. The estimate is
 p_k = theta + s_k, the velocity (delta + dt^2 u) / dt.
 """
 
@@ -23,7 +23,7 @@ import jax.numpy as jnp
 
 from circumnav_jax.estimation.relative_kf import STATUS_NO_PREVIOUS_RANGE, STATUS_NONFINITE_INPUT, STATUS_OK
 from circumnav_jax.estimation.vio_clock_kf import (
-    STATUS_GATED, EventFilter, EventInfo, EventInputs, EventParams, gaussian_loglik,
+    STATUS_GATED, STATUS_SHORT_BASELINE, EventFilter, EventInfo, EventInputs, EventParams, gaussian_loglik,
 )
 
 __all__ = ["EventRlsState", "event_rls"]
@@ -87,7 +87,8 @@ def _step(state: EventRlsState, inputs: EventInputs, params: EventParams):
     finite_delta = jnp.all(jnp.isfinite(delta)) & finite_u & jnp.all(jnp.isfinite(lever))
     has_range = jnp.isfinite(d)
     chain = jnp.isfinite(state.d_prev)
-    ok = has_range & finite_delta & chain
+    short = has_range & chain & ((state.n + s_per) * jnp.asarray(params.period, dtype) < params.min_baseline)
+    ok = has_range & finite_delta & chain & ~short
     u_s = jnp.where(finite_u, u, 0.0)
     dl = jnp.where(finite_delta, delta, 0.0)
     d_s = jnp.where(ok, d, 1.0)
@@ -122,14 +123,15 @@ def _step(state: EventRlsState, inputs: EventInputs, params: EventParams):
     v = jnp.where(finite_delta, (dl + dt * dt * u_s) / dt, state.x[2:] + dt * u_s)
     S = sig[0] * denom
     nis = jnp.where(upd, e * e / S, 0.0)
-    point = has_range & finite_delta & ~gated  # the range taken into the chain (as in vio_clock_kf)
+    point = has_range & finite_delta & ~gated & ~short  # the range taken into the chain (as in vio_clock_kf)
     new = EventRlsState(
         x=jnp.concatenate([theta + s, v]), P=_cov(P_theta, sig, dt), theta=theta, P_theta=P_theta, s=s,
         g_prev=jnp.where(point, g, state.g_prev),
         d_prev=jnp.where(point, d, jnp.where(finite_delta, state.d_prev, jnp.nan)),
         n=jnp.where(point, 0.0, n), k=state.k + s_per)
     status = jnp.where(~finite_delta & has_range, STATUS_NONFINITE_INPUT,
-                       jnp.where(gated, STATUS_GATED, jnp.where(upd, STATUS_OK, STATUS_NO_PREVIOUS_RANGE)))
+                       jnp.where(gated, STATUS_GATED, jnp.where(
+                           upd, STATUS_OK, jnp.where(short, STATUS_SHORT_BASELINE, STATUS_NO_PREVIOUS_RANGE))))
     eye = jnp.eye(3, dtype=dtype)
     info = EventInfo(innovation=jnp.stack([jnp.where(upd, e, 0.0), 0.0 * e, 0.0 * e]),
                      S=eye.at[0, 0].set(jnp.where(upd, S, 1.0)), nis=nis,

@@ -495,3 +495,41 @@ def test_registry_unknown_name():
     assert "ukf" in msg
     for name in rf.EVENT_METHODS:
         assert name in msg
+
+
+# --------------------------------------------------------------------------- minimum baseline, tempering
+
+
+def test_min_baseline_skips_close_ranges():
+    """A range every 0.1 s with min_baseline 0.45 s: the chain filters use every fifth range
+    (the first at least 0.45 s after the last one taken; 4 x 0.1 s is 0.4 s, 5 x 0.1 s is
+    0.5 s), flag the others STATUS_SHORT_BASELINE, and still converge (final error < 0.05 m);
+    the range EKF ignores the baseline and takes them all."""
+    from circumnav_jax.estimation.vio_clock_kf import STATUS_SHORT_BASELINE
+
+    rng, p, delta, u, dt, _ = pair(0, irregular_dt=False)
+    idx = np.arange(T)
+    params = _params(rel=CLEAN_REL, sigma_range=1e-4, min_baseline=0.45)
+    inputs = EventInputs(ranges(p, idx), delta, u, dt, np.zeros((T, 2)))
+    for name in CHAIN_NAMES + ("range_ekf",):
+        x, P, info, _ = run(name, params, inputs, start_near(p))
+        if name == "range_ekf":
+            assert info.updated[1:].all(), name
+            continue
+        upd = np.nonzero(info.updated)[0]
+        assert np.all(np.diff(upd) == 5), (name, upd[:10])
+        assert np.all(info.status[1:][~info.updated[1:]] == STATUS_SHORT_BASELINE), name
+        assert pos_err(x, p)[-1] < 0.05, name
+
+
+def test_grid_posterior_tempers_bursts_of_ranges():
+    """Ranges one period apart count as one per ``decorrelation`` periods: the tempered
+    posterior after a dense burst is broader than the untempered one (which treats the
+    correlated errors as independent), by about sqrt(10) on the major axis (asserted > 2x)."""
+    rng, p, delta, u, dt, _ = pair(1, irregular_dt=False)
+    idx = np.arange(0, K_MAX)  # 6.4 s of ranges every 0.1 s
+    ev, _ = events(p, delta, dt, idx, 0.05, rng)
+    tempered = jax.tree_util.tree_map(np.asarray, _grid(InitParams(decorrelation=10.0))(*ev))
+    naive = jax.tree_util.tree_map(np.asarray, _grid(InitParams(decorrelation=1e-9))(*ev))
+    k = len(idx) - 1
+    assert tempered.major_std[k] > 2.0 * naive.major_std[k], (tempered.major_std[k], naive.major_std[k])

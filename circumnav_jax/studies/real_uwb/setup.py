@@ -16,7 +16,7 @@ from circumnav_jax.studies.relative_localization.setup import LABELS as _SIM_LAB
 from circumnav_jax.studies.relative_localization.setup import METHODS as PAPER_METHODS
 
 __all__ = ["LABELS", "METHODS", "PAPER_METHODS", "RHO_MIN", "SIM_TABLE_I_FALLBACK", "VARIANTS", "StudyConfig",
-           "Variant", "prior_event_params", "INIT_PARAMS", "UWB_SIGMA_PRIOR"]
+           "Variant", "prior_event_params", "INIT_PARAMS", "MIN_BASELINE_S", "UWB_SIGMA_PRIOR"]
 
 METHODS = PAPER_METHODS + ("range_ekf",)
 """The paper's four filters (on the VIO clock) and the range-EKF baseline."""
@@ -45,7 +45,11 @@ _TABLE_LABELS = {"RLS": "rls", "KF": "kf", "modified KF": "modified_kf",
                   "bias-compensated KF (ours)": "bias_compensated_kf"}
 
 
-def prior_event_params(vio_sigma: float = 0.01, dtype=np.float64) -> dict:
+MIN_BASELINE_S = 1.0
+"""The KFs' and RLS's minimum time between the two ranges of a pseudo-measurement (s)."""
+
+
+def prior_event_params(vio_sigma: float = 0.01, dtype=np.float64, min_baseline: float = MIN_BASELINE_S) -> dict:
     """Per method, the noise assumed before seeing any data (the ``--noise prior`` run and the
     noise fit's starting point), per 0.1 s period:
 
@@ -54,14 +58,18 @@ def prior_event_params(vio_sigma: float = 0.01, dtype=np.float64) -> dict:
       the velocity may change by about 0.7 m/s per period: a quadrotor's accelerations);
     * sigma_range = UWB_SIGMA_PRIOR^2, Sigma*_0 = 0.01 m^4 (a floor); RLS forgetting 0.999 per
       period (a 100 s memory: the VIO drift is slow); the EKF's Q adds 1e-5 m^2 per period to the VIO's;
-    * Huber threshold 2 prior standard deviations on every range update (long-tailed errors).
+    * Huber threshold 2 prior standard deviations on every range update (long-tailed errors);
+    * the KFs and RLS pair ranges at least ``min_baseline`` s apart (at 10 Hz consecutive
+      ranges carry almost no information in their difference; 1 s leaves the sparse sample's
+      median gap of 1.4 s alone).
     """
     sd = 2.0 * vio_sigma ** 2
     rel = RelFilterParams(q=np.array([1e-5, 1e-5, 0.5, 0.5], dtype), sigma_star=np.array([0.01, sd, sd], dtype),
                           sigma_delta=np.array([sd, sd], dtype), a=np.asarray(0.05, dtype), p0=np.asarray(1.0, dtype),
                           rls_lambda=np.asarray(0.999, dtype), rls_p0=np.asarray(100.0, dtype))
     base = EventParams(rel=rel, sigma_range=np.asarray(UWB_SIGMA_PRIOR ** 2, dtype), gate=np.asarray(np.inf, dtype),
-                       huber=np.asarray(2.0, dtype), period=np.asarray(0.1, dtype), init_p0=np.asarray(1.0, dtype))
+                       huber=np.asarray(2.0, dtype), period=np.asarray(0.1, dtype), init_p0=np.asarray(1.0, dtype),
+                       min_baseline=np.asarray(min_baseline, dtype))
     out = {m: base for m in METHODS}
     out["range_ekf"] = base._replace(rel=rel._replace(q=np.array([1e-5, 1e-5, 0.0, 0.0], dtype)))
     return out
