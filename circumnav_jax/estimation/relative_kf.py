@@ -36,6 +36,8 @@ __all__ = ["STATUS_OK", "STATUS_NO_PREVIOUS_RANGE", "STATUS_NONFINITE_INPUT", "R
            "classical_kf", "modified_kf", "bias_compensated_kf"]
 
 
+_LOG_2PI = float(np.log(2.0 * np.pi))
+
 STATUS_OK = 0
 """The measurement update ran."""
 
@@ -129,6 +131,8 @@ class RelInfo(NamedTuple):
       nis: () innovation' S^-1 innovation (dimensionless; 0 when no update ran).
       updated: () bool, whether the measurement update ran.
       status: () int32, one of the STATUS_* codes.
+      loglik: () log N(innovation; 0, S), the step's term of the marginal likelihood
+        (0 when no update ran).
     """
 
     innovation: jnp.ndarray
@@ -136,6 +140,7 @@ class RelInfo(NamedTuple):
     nis: jnp.ndarray
     updated: jnp.ndarray
     status: jnp.ndarray
+    loglik: jnp.ndarray
 
 
 class RelativeFilter(NamedTuple):
@@ -320,12 +325,16 @@ def _make_flat_step(dt: float, inflate: bool, compensate: bool):
         status = jnp.where(
             ~finite_now, STATUS_NONFINITE_INPUT, jnp.where(have_prev, STATUS_OK, STATUS_NO_PREVIOUS_RANGE)
         ).astype(jnp.int32)
+        det = (S[0][0] * (S[1][1] * S[2][2] - S[1][2] * S[1][2]) - S[0][1] * (S[0][1] * S[2][2] - S[1][2] * S[0][2])
+               + S[0][2] * (S[0][1] * S[1][2] - S[1][1] * S[0][2]))
+        logdet = jnp.log(jnp.where(valid, det, 1.0))
         info = RelInfo(
             innovation=jnp.where(valid[..., None], jnp.stack(innov, axis=-1), 0.0),
             S=smallmat.to_array(S, d_s),
             nis=jnp.where(valid, nis, 0.0),
             updated=valid,
             status=status,
+            loglik=jnp.where(valid, -0.5 * (nis + logdet + 3.0 * _LOG_2PI), 0.0),
         )
         return x_new + P_new + (d, k), info
 

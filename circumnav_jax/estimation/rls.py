@@ -25,7 +25,7 @@ import jax.numpy as jnp
 from circumnav_jax.estimation.relative_kf import (
     STATUS_NO_PREVIOUS_RANGE, STATUS_NONFINITE_INPUT, STATUS_OK, RelativeFilter, RelInfo, RelInputs,
 )
-from circumnav_jax.estimation.relative_kf import RelFilterParams
+from circumnav_jax.estimation.relative_kf import _LOG_2PI, RelFilterParams
 
 __all__ = ["RlsState", "rls"]
 
@@ -150,6 +150,7 @@ def rls(dt: float = 0.1) -> RelativeFilter:
             nis=jnp.where(valid, e * e / S, 0.0),
             updated=valid,
             status=status,
+            loglik=jnp.where(valid, -0.5 * (e * e / S + jnp.log(jnp.where(valid, S, 1.0)) + _LOG_2PI), 0.0),
         )
         return new_state, info
 

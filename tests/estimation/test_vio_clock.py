@@ -533,3 +533,23 @@ def test_grid_posterior_tempers_bursts_of_ranges():
     naive = jax.tree_util.tree_map(np.asarray, _grid(InitParams(decorrelation=1e-9))(*ev))
     k = len(idx) - 1
     assert tempered.major_std[k] > 2.0 * naive.major_std[k], (tempered.major_std[k], naive.major_std[k])
+
+
+@pytest.mark.parametrize("name", CHAIN_NAMES)
+def test_fixed_rate_filters_carry_the_loglik(name):
+    """The fixed-rate filters' Info.loglik is log N(innovation; 0, S) where the update ran
+    (scipy's density, 1e-9), 0 on the first step (no previous range)."""
+    rng, p, delta, u, dt, _ = pair(2, irregular_dt=False)
+    f = rf.make_filter(name, PERIOD)
+    prm = RelFilterParams()
+    step = jax.jit(f.step)
+    state = f.init(prm)
+    d = np.linalg.norm(p, axis=1) + 0.05 * rng.standard_normal(T)
+    for k in range(20):
+        state, info = step(state, RelInputs(jnp.asarray(d[k]), jnp.asarray(delta[k]), jnp.asarray(u[k])), prm)
+        if k == 0:
+            assert float(info.loglik) == 0.0 and not bool(info.updated)
+            continue
+        inn, S = np.asarray(info.innovation), np.asarray(info.S)
+        ref = stats.multivariate_normal(np.zeros(inn.shape[0]), S).logpdf(inn)
+        assert float(info.loglik) == pytest.approx(ref, abs=1e-9), (name, k)
