@@ -324,8 +324,13 @@ def short_run(tmp_path_factory):
     C.default_config()  # the study's defaults import JAX (seconds): not inside the timed run
     W._default_vehicle_factory()  # nor the vehicles' MAVLink (pymavlink) import
     t0 = time.time() + 0.3
+    # max_backlog_s: a loaded machine (the PX4 test beside this one) stalled the world 1.2 s, and the
+    # default 0.25 s backlog then skips ticks (their rows and samples missing, by design); with a
+    # backlog longer than the run every tick runs, late ones at once, so what is checked below (ticks,
+    # rows, 200 Hz on the world's own clock) does not depend on the load
     cfg = dict(n_agents=2, t0=t0, duration_s=2.6, fail_slot=1, fail_at_s=1.6, seed=3, mav_ports=p[:2],
-               feed_ports=p[2:], out_dir=str(out), path=dict(speed=0.0, jitter=0.0), occluders=dict(circles=[]))
+               feed_ports=p[2:], out_dir=str(out), path=dict(speed=0.0, jitter=0.0), occluders=dict(circles=[]),
+               max_backlog_s=60.0)
     res = {}
     thread = threading.Thread(target=lambda: res.update(W.run_world(cfg)))
     thread.start()
@@ -345,7 +350,7 @@ def test_run_world_feeds(short_run):
     for i in range(2):
         ts = np.array([f["timestamp"] for f in ranges[i]])
         before = ts[ts < fail_wall]
-        # ~200 Hz per link while both are alive (the run began about 0.3 s before t0)
+        # 200 Hz per link on the world's clock (timestamps are the ticks' deadlines) while both are alive
         rate = before.size / (fail_wall - before[0])
         assert 190 < rate < 210, rate
         assert np.all(np.diff(before) > 0.004)
