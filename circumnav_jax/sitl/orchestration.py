@@ -49,10 +49,11 @@ __all__ = ["run_sitl", "free_udp_ports", "PX4_SIH_TUNING"]
 #: the SIH quadrotor's set-up used with real PX4, set and confirmed by each runtime with its
 #: required parameters: the horizontal velocity-loop gain raised from PX4's 1.8 (1/s) so that
 #: PX4 follows the runtime's velocity-and-acceleration trajectory closer (90 s runs, radius
-#: RMS 0.60 -> 0.44 m), and the EKF's GPS position noise raised from 0.5 m so that its local
+#: RMS: 0.60 m at 1.8; 0.33-0.41 at 4; 0.30-0.32 at 6; 0.27-0.29 at 8, three runs; above the
+#: 1.2-5 PX4 documents for real airframes: SIH's simulated vehicle, not a flight tuning), and the EKF's GPS position noise raised from 0.5 m so that its local
 #: position (the runtime's odometry) wanders less against SIH's truth (10 s drift 0.25 ->
 #: 0.1 m), closer to a VIO's. Measured in docs/results.md ("SITL against real PX4").
-PX4_SIH_TUNING = {"MPC_XY_VEL_P_ACC": 4.0, "EKF2_GPS_P_NOISE": 5.0}
+PX4_SIH_TUNING = {"MPC_XY_VEL_P_ACC": 8.0, "EKF2_GPS_P_NOISE": 5.0}
 
 
 def free_udp_ports(n: int) -> list[int]:
