@@ -27,7 +27,7 @@ from circumnav_jax.estimation.relative_kf import (
 )
 from circumnav_jax.estimation.relative_kf import _LOG_2PI, RelFilterParams
 
-__all__ = ["RlsState", "rls"]
+__all__ = ["RlsState", "rls", "rls_recursion"]
 
 
 class RlsState(NamedTuple):
@@ -125,12 +125,7 @@ def rls(dt: float = 0.1) -> RelativeFilter:
         phiPphi = del_s[0] * Pphi[0] + del_s[1] * Pphi[1]
         denom = lam + phiPphi
         e = t - (del_s[0] * th[0] + del_s[1] * th[1])
-        g = [Pphi[0] / denom, Pphi[1] / denom]
-        th_new = jnp.stack([th[0] + g[0] * e, th[1] + g[1] * e])
-        p00 = (Pt[0, 0] - g[0] * Pphi[0]) / lam
-        p01 = (Pt[0, 1] - 0.5 * (g[0] * Pphi[1] + g[1] * Pphi[0])) / lam
-        p11 = (Pt[1, 1] - g[1] * Pphi[1]) / lam
-        Pt_new = jnp.stack([jnp.stack([p00, p01]), jnp.stack([p01, p11])])
+        th_new, Pt_new = rls_recursion(th, Pt, Pphi, e, denom, lam)
 
         theta = jnp.where(valid, th_new, th)
         P_theta = jnp.where(valid, Pt_new, Pt)
@@ -155,6 +150,19 @@ def rls(dt: float = 0.1) -> RelativeFilter:
         return new_state, info
 
     return RelativeFilter(init, step, "rls")
+
+
+def rls_recursion(th, Pt, Pphi, e, denom, lam):
+    """One RLS recursion: g = P phi / denom, theta + g e, (P - g phi' P) / lam (symmetrised).
+
+    Args: th (2,), Pt (2, 2), Pphi: 2 leaves P phi, e () the residual, denom () lambda w + phi' P phi,
+    lam () the forgetting factor. Returns (theta (2,), P_theta (2, 2))."""
+    g = [Pphi[0] / denom, Pphi[1] / denom]
+    th_new = jnp.stack([th[0] + g[0] * e, th[1] + g[1] * e])
+    p00 = (Pt[0, 0] - g[0] * Pphi[0]) / lam
+    p01 = (Pt[0, 1] - 0.5 * (g[0] * Pphi[1] + g[1] * Pphi[0])) / lam
+    p11 = (Pt[1, 1] - g[1] * Pphi[1]) / lam
+    return th_new, jnp.stack([jnp.stack([p00, p01]), jnp.stack([p01, p11])])
 
 
 def _cov(P_theta, sig, dt):

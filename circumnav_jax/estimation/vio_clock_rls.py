@@ -22,6 +22,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 
 from circumnav_jax.estimation.relative_kf import STATUS_NO_PREVIOUS_RANGE, STATUS_NONFINITE_INPUT, STATUS_OK
+from circumnav_jax.estimation.rls import rls_recursion
 from circumnav_jax.estimation.vio_clock_kf import (
     STATUS_GATED, STATUS_SHORT_BASELINE, EventFilter, EventInfo, EventInputs, EventParams, gaussian_loglik,
 )
@@ -112,12 +113,7 @@ def _step(state: EventRlsState, inputs: EventInputs, params: EventParams):
     huber = jnp.asarray(params.huber, dtype)
     w = w * jnp.where(zs > huber, zs / jnp.where(zs > huber, huber, 1.0), 1.0)
     denom = lam_n * w + phiPphi
-    gk = [Pphi[0] / denom, Pphi[1] / denom]
-    th_new = jnp.stack([th[0] + gk[0] * e, th[1] + gk[1] * e])
-    p00 = (Pt[0, 0] - gk[0] * Pphi[0]) / lam_n
-    p01 = (Pt[0, 1] - 0.5 * (gk[0] * Pphi[1] + gk[1] * Pphi[0])) / lam_n
-    p11 = (Pt[1, 1] - gk[1] * Pphi[1]) / lam_n
-    Pt_new = jnp.stack([jnp.stack([p00, p01]), jnp.stack([p01, p11])])
+    th_new, Pt_new = rls_recursion(th, Pt, Pphi, e, denom, lam_n)
     theta = jnp.where(upd, th_new, th)
     P_theta = jnp.where(upd, Pt_new, Pt)
     v = jnp.where(finite_delta, (dl + dt * dt * u_s) / dt, state.x[2:] + dt * u_s)
