@@ -30,7 +30,8 @@ LAYERS = {
     "experiment": 4,
     "studies": 5,
     "bench": 6, "sitl": 6,
-    "cli": 7,
+    "faults": 7,
+    "cli": 8,
 }
 MAX_LINES = 500
 

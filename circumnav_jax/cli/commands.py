@@ -79,7 +79,7 @@ def _study(name: str, trials: int, seed: int, out: str | None, quick: bool = Fal
 def cmd_study(args) -> int:
     configure(args.float32)
     s = _study(args.name, args.trials, args.seed, args.out, chunk_size=args.chunk_size, float32=args.float32,
-               quiet=args.json, target_filter=args.target_filter, tuned=args.params, data=args.data,
+               quiet=args.json, target_filter=args.target_filter, tuned=args.tuned, data=args.data,
                experiment=args.experiment, noise=args.noise)
     if args.json:
         _print_json(s)
@@ -273,11 +273,11 @@ def cmd_export(args) -> int:
     from circumnav_jax.sim.scenario import default_params
 
     tuned = None
-    if args.params:
+    if args.tuned:
         from circumnav_jax.agent.tuned_file import load_tuned
-        tuned = load_tuned(args.params)
+        tuned = load_tuned(args.tuned)
     m = export_agent(args.out, args.agents, default_params(), default_closed_loop_params(args.agents), tuned=tuned,
-                     tuned_path=args.params, rel_filter=args.rel_filter, target_filter=args.target_filter)
+                     tuned_path=args.tuned, rel_filter=args.rel_filter, target_filter=args.target_filter)
     if args.json:
         _print_json({"out": args.out, "n_agents": m["n_agents"], "param_hash": m["param_hash"],
                      "functions": {k: v["sha256"] for k, v in m["functions"].items()},
@@ -297,7 +297,7 @@ def cmd_sitl(args) -> int:
 
     try:
         r = run_sitl(args.agents, args.duration, fail_slot=fail, fail_at_s=args.fail_at, seed=args.seed,
-                     out_dir=args.out, tuned_path=args.params, progress=not args.json and sys.stderr.isatty(),
+                     out_dir=args.out, tuned_path=args.tuned, progress=not args.json and sys.stderr.isatty(),
                      autopilot=args.autopilot, px4_path=args.px4)
     except Px4NotFound as e:
         print(f"circumnav: error: {e}", file=sys.stderr)
@@ -327,12 +327,12 @@ def cmd_bench_onboard(args) -> int:
     from circumnav_jax.sim.scenario import default_params
 
     tuned = None
-    if args.params:
+    if args.tuned:
         from circumnav_jax.agent.tuned_file import load_tuned
-        tuned = load_tuned(args.params)
+        tuned = load_tuned(args.tuned)
     with tempfile.TemporaryDirectory() as d:
         export_agent(d, args.agents, default_params(), default_closed_loop_params(args.agents), tuned=tuned,
-                     tuned_path=args.params)
+                     tuned_path=args.tuned)
         r = run_bench(d, args.seconds, realtime_priority=None if args.no_realtime else 10)
     if args.json:
         _print_json(r)
@@ -405,3 +405,24 @@ def cmd_tune(args) -> int:
         print(f"{r['steps_run']} steps in {r['seconds']:.1f} s; gradient step {r['grad_step_seconds_median']:.2f} s = "
               f"{r['grad_cost_ratio']:.2f} x a forward evaluation; written {args.out}")
     return 0
+
+
+def cmd_faults(args) -> int:
+    from circumnav_jax.faults.campaign import SECTIONS, run_campaign
+
+    sections = SECTIONS if not args.sections else tuple(s.strip() for s in args.sections.split(",") if s.strip())
+    unknown = [s for s in sections if s not in SECTIONS]
+    if unknown or not sections:
+        raise ValueError(f"--sections: unknown {', '.join(unknown) or '(none given)'}; available: {', '.join(SECTIONS)}")
+    configure(False)
+    progress = None if args.json else (lambda m: print(m, file=sys.stderr, flush=True))
+    s = run_campaign(args.out, seed=args.seed, quick=args.quick, sections=sections, progress=progress)
+    if args.json:
+        _print_json({k: v for k, v in s.items() if k != "sections"} | {"out": args.out})
+    else:
+        for label, ok in s["checks"].items():
+            print(f"{'ok    ' if ok else 'FAILED'} {label}")
+        for k, v in s["errors"].items():
+            print(f"error  {k}: {v}")
+        print(f"{len(sections)} sections in {s['seconds']:.0f} s; report: {os.path.join(args.out, 'report.md')}")
+    return 0 if s["ok"] else 1

@@ -27,6 +27,7 @@ from circumnav_jax.cli.commands import (
     cmd_bench,
     cmd_bench_onboard,
     cmd_export,
+    cmd_faults,
     cmd_replay,
     cmd_reproduce,
     cmd_sitl,
@@ -39,9 +40,19 @@ from circumnav_jax.cli.commands import (
 __all__ = ["build_parser"]
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with a one-line usage error: ``circumnav study: error: ... (--help for the options)``."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {' '.join(message.split())} (`{self.prog} --help` for the options)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="circumnav", description=__doc__.split("\n\n")[0])
-    sub = p.add_subparsers(dest="command", required=True)
+    from circumnav_jax import __version__
+
+    p = _Parser(prog="circumnav", description=__doc__.split("\n\n")[0])
+    p.add_argument("--version", action="version", version=f"circumnav-jax {__version__}")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     s = sub.add_parser("study", help="run one study")
     s.add_argument("name", choices=STUDIES)
@@ -53,7 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--float32", action="store_true", help="run in float32 (default float64)")
     s.add_argument("--target-filter", choices=("ci_dkf", "event_dkf"), default=None,
                    help="circumnavigation: the agents' target filter (default ci_dkf; event_dkf is the paper's literal update)")
-    s.add_argument("--params", default=None, metavar="TUNED_JSON",
+    s.add_argument("--tuned", default=None, metavar="TUNED_JSON",
                    help="run with the values of a tuned-parameter file from `circumnav tune`")
     s.add_argument("--data", default=None, metavar="DIR",
                    help="real-uwb: a data folder in the MILUV layout (default $CIRCUMNAV_MILUV_DIR or the shipped sample)")
@@ -149,7 +160,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.set_defaults(func=cmd_bench)
 
     e = sub.add_parser("export", help="serialise one agent's step functions (jax.export) for the onboard runtime")
-    e.add_argument("--params", default=None, help="a tuned-parameter file (circumnav tune)")
+    e.add_argument("--tuned", default=None, metavar="TUNED_JSON", help="a tuned-parameter file (circumnav tune)")
     e.add_argument("--agents", type=_positive_int, default=3)
     e.add_argument("--out", default="artifacts")
     e.add_argument("--rel-filter", default="modified_kf", choices=["modified_kf", "classical_kf", "bias_compensated_kf"])
@@ -168,7 +179,7 @@ def build_parser() -> argparse.ArgumentParser:
     si.add_argument("--fail-slot", type=int, default=2, help="the agent that fails (default 2)")
     si.add_argument("--fail-at", type=float, default=None, help="seconds after the start (default: half the run)")
     si.add_argument("--no-failure", action="store_true")
-    si.add_argument("--params", default=None, help="a tuned-parameter file to export and fly")
+    si.add_argument("--tuned", default=None, metavar="TUNED_JSON", help="a tuned-parameter file to export and fly")
     si.add_argument("--seed", type=int, default=0)
     si.add_argument("--out", default="sitl_out")
     si.add_argument("--json", action="store_true")
@@ -177,7 +188,7 @@ def build_parser() -> argparse.ArgumentParser:
     bo = sub.add_parser("bench-onboard", help="per-agent step latency and loop jitter of the onboard runtime (10 Hz)")
     bo.add_argument("--agents", type=_positive_int, default=3)
     bo.add_argument("--seconds", type=float, default=30.0)
-    bo.add_argument("--params", default=None, help="a tuned-parameter file")
+    bo.add_argument("--tuned", default=None, metavar="TUNED_JSON", help="a tuned-parameter file")
     bo.add_argument("--no-realtime", action="store_true", help="the default scheduler instead of SCHED_FIFO")
     bo.add_argument("--json", action="store_true")
     bo.set_defaults(func=cmd_bench_onboard)
@@ -188,6 +199,15 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--variant", default=None, help="other artifacts (e.g. another filter) to run on the same inputs")
     rp.add_argument("--json", action="store_true")
     rp.set_defaults(func=cmd_replay)
+
+    fa = sub.add_parser("faults", help="the fault campaign: bad packets, wrong MAVLink, full disk, kills, torn logs")
+    fa.add_argument("--quick", action="store_true", help="short sections (about two minutes; the full one about ten)")
+    fa.add_argument("--sections", default=None, metavar="S1,S2",
+                    help="a subset of: packets, mavlink, full_disk, kill_resume, torn_logs (default: all)")
+    fa.add_argument("--seed", type=int, default=0)
+    fa.add_argument("--out", default="faults_out", help="directory for report.md, results.json and figures")
+    fa.add_argument("--json", action="store_true")
+    fa.set_defaults(func=cmd_faults)
     return p
 
 
