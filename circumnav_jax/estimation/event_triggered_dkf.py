@@ -17,12 +17,15 @@ with u_i0 = u_i. One step, written for one agent (vmap over agents and trials):
   "always" -- always-fuse: own direct (if visible) and every visible neighbour's indirect
               measurement fused as independent measurements, plus consensus;
   "local"  -- local KF: own direct measurement only, no neighbours, no consensus;
-  "ci"     -- the paper's trigger, fused consistently: the own direct measurement by a Kalman
-              update, an indirect measurement (whose relative-filter error is correlated in
-              time, so repeated Kalman updates would count it again every step) and the
-              neighbours' indirect priors by covariance intersection (fast-CI weights
-              proportional to 1 / tr P), which stays consistent whatever the unknown
-              correlations between the agents' estimates.
+  "ci"     -- the paper's trigger, fused without double counting: the own direct measurement
+              by a Kalman update, an indirect measurement (whose relative-filter error is
+              correlated in time, so repeated Kalman updates would count it again every step)
+              and the neighbours' indirect priors by covariance intersection (fast-CI weights
+              proportional to 1 / tr P), which is conservative whatever the unknown
+              correlations between the agents' estimates if its inputs are consistent. The
+              filter as a whole is not consistent: the dkf-occlusion study measures it
+              pessimistic on a still target (ANEES 1.57 [1.56, 1.58]) and optimistic on a
+              walking one (2.18 [2.17, 2.20]), its constant-velocity model lagging the turns.
 When no usable measurement and no neighbour prior exist the step predicts only and says
 so in ``Info.mode`` (DESIGN pitfall 6). A NaN measurement counts as not visible; a
 neighbour whose message is missing (mask False or non-finite) is left out of every sum.
@@ -337,8 +340,8 @@ def always_fuse_dkf(dt: float = 0.1) -> TargetFilter:
 
 def ci_dkf(dt: float = 0.1) -> TargetFilter:
     """Variant: the paper's event trigger with covariance intersection for the indirect
-    measurement and the consensus (consistent under unknown correlations; measured in the
-    dkf-occlusion study).
+    measurement and the consensus (conservative under unknown correlations when its inputs are
+    consistent; its measured consistency is in the dkf-occlusion study, docs/results.md).
 
     Args:
       dt: filter period (s), a Python float (static).

@@ -25,11 +25,17 @@ Statistics (M = 400 independent trials, T = 300 steps, each at two-sided 95 %):
   about +-10 %).
 * Time-averaged NEES: NEES is strongly correlated in time (correlation time ~ 100 steps
   here), so chi2(M T n) bounds would be far too tight. Instead each trial's time average
-  has mean exactly n = 4, trials are i.i.d., and the grand mean must be within
-  1.96 standard errors (the across-trial SD / sqrt(M); about +-2 %) of 4.
+  has mean exactly n = 4, trials are i.i.d., and the grand mean's 95 % t interval over
+  trials (``metrics.pooled_anees``: the across-trial SD / sqrt(M) times t_{M-1}; about
+  +-2 %) must contain 4 (verdict "consistent").
+* Per-instant coverage: the share of all T instants whose ANEES lies inside the
+  per-instant bounds chi2(4M)/M (not Bonferroni-corrected) is 0.95 within its binomial
+  tolerance on the effective number of instants (``metrics.instant_coverage``).
 
 Power: the negative checks show that a filter whose covariance is wrong by 20 % (P and S
-scaled by 1.2 or 0.8), or a filter run with R scaled by 2, leaves these bounds.
+scaled by 1.2 or 0.8), or a filter run with R scaled by 2, leaves these bounds, is called
+"optimistic" or "pessimistic" by the pooled interval on the side the scaling predicts, and
+fails the coverage.
 """
 
 import functools
@@ -40,6 +46,7 @@ import pytest
 from scipy import stats
 
 from circumnav_jax.estimation import filter_registry as rf
+from circumnav_jax.experiment import metrics
 from circumnav_jax.sim import scenario
 from circumnav_jax.estimation.relative_kf import RelInputs
 
@@ -89,13 +96,11 @@ def run_kf(params, inputs):
 
 
 def statistics(x_true, x_hat, P, nis, updated, p_scale=1.0, s_scale=1.0):
-    """(ANIS, ANEES at the checkpoints, time-averaged NEES, its standard error)."""
+    """(ANIS, ANEES at the checkpoints, the NEES (M, T))."""
     e = x_true - x_hat
     nees = np.einsum("...i,...i->...", e, np.linalg.solve(p_scale * P, e[..., None])[..., 0])
     anis = nis[updated].mean() / s_scale
-    anees_k = nees[:, CHECKPOINTS].mean(0)
-    per_trial = nees.mean(1)
-    return anis, anees_k, per_trial.mean(), per_trial.std(ddof=1) / np.sqrt(len(per_trial))
+    return anis, nees[:, CHECKPOINTS].mean(0), nees
 
 
 def bounds(n_updates, n=4, m=3):
@@ -103,8 +108,7 @@ def bounds(n_updates, n=4, m=3):
     anis_b = stats.chi2.ppf([LEVEL / 2, 1 - LEVEL / 2], nu) / n_updates
     a = LEVEL / J
     anees_b = stats.chi2.ppf([a / 2, 1 - a / 2], n * M) / M
-    z = stats.norm.ppf(1 - LEVEL / 2)
-    return anis_b, anees_b, z
+    return anis_b, anees_b
 
 
 @pytest.fixture(scope="module")
@@ -118,12 +122,13 @@ def experiment():
 
 def _check(x_true, out, **scale):
     x_hat, P, nis, upd = out
-    anis, anees_k, tavg, se = statistics(x_true, x_hat, P, nis, upd, **scale)
-    anis_b, anees_b, z = bounds(int(upd.sum()))
+    anis, anees_k, nees = statistics(x_true, x_hat, P, nis, upd, **scale)
+    anis_b, anees_b = bounds(int(upd.sum()))
+    pooled = metrics.pooled_anees(nees.sum(1), nees.shape[1], 4, level=1 - LEVEL)
     return dict(
         anis=anis, anis_ok=anis_b[0] <= anis <= anis_b[1], anis_b=anis_b,
         anees_k=anees_k, anees_in=(anees_b[0] <= anees_k) & (anees_k <= anees_b[1]), anees_b=anees_b,
-        tavg=tavg, se=se, tavg_ok=abs(tavg - 4.0) <= z * se,
+        pooled=pooled, coverage=metrics.instant_coverage(nees, 4, level=1 - LEVEL),
     )
 
 
@@ -134,7 +139,8 @@ def test_nees_nis_inside_chi2_bounds(experiment):
     r = _check(x_true, out)
     assert r["anis_ok"], (r["anis"], r["anis_b"])
     assert r["anees_in"].all(), (r["anees_k"], r["anees_b"])
-    assert r["tavg_ok"], (r["tavg"], r["se"])
+    assert r["pooled"]["verdict"] == "consistent", r["pooled"]
+    assert r["coverage"]["ok"], r["coverage"]
 
 
 @pytest.mark.parametrize("scale", [1.2, 0.8])
@@ -144,7 +150,9 @@ def test_covariance_wrong_by_20_percent_is_detected(scale, experiment):
     out = run_kf(params, inputs)
     r = _check(x_true, out, p_scale=scale, s_scale=scale)
     assert not r["anis_ok"], r["anis"]
-    assert not r["tavg_ok"], (r["tavg"], r["se"])
+    # P reported too large -> NEES too small: pessimistic; too small -> optimistic
+    assert r["pooled"]["verdict"] == ("pessimistic" if scale > 1 else "optimistic"), r["pooled"]
+    assert not r["coverage"]["ok"], r["coverage"]
     assert (~r["anees_in"]).sum() >= J // 2, r["anees_k"]
 
 
@@ -154,5 +162,6 @@ def test_filter_with_doubled_R_is_detected(experiment):
     out = run_kf(params._replace(sigma_star=2.0 * np.asarray(params.sigma_star)), inputs)
     r = _check(x_true, out)
     assert not r["anis_ok"], r["anis"]
-    assert not r["tavg_ok"], (r["tavg"], r["se"])
+    assert r["pooled"]["verdict"] != "consistent", r["pooled"]
+    assert not r["coverage"]["ok"], r["coverage"]
     assert (~r["anees_in"]).sum() >= J // 2, r["anees_k"]

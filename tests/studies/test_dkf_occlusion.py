@@ -150,7 +150,7 @@ def test_with_every_quadrotor_seeing_the_dkf_is_within_a_measured_factor_of_the_
     it, see the study's report)."""
     sc = Scenario(n_agents=2, n_steps=600, dt=0.1, burn_in_s=30.0, record_every=2)
     ol = study.variant_params("still", sc, PARAMS)._replace(occluders=visibility.no_occluders())
-    s = dk_run._variant_summary(_run(ol, 8, 5, sc), 8, 2)
+    s = dk_run._variant_summary(_run(ol, 8, 5, sc), 8, 2, sc)
     assert s["occluded_share"] == 0.0 and s["indirect_share"] == 0.0
     c = s["rmse_visible"]["centralized_kf"]
     ratio = {m: s["rmse_visible"][m] / c for m in study.METHODS}
@@ -170,18 +170,141 @@ def test_trial_numbers_do_not_depend_on_the_chunk_size():
         np.testing.assert_allclose(a[m]["err_t"], b[m]["err_t"], rtol=1e-6)
 
 
-def test_small_study_summary_has_the_issue_keys(tmp_path):
+def _synthetic_run(rng, trials=60, steps=400, n=2, burn=100, every=2, scales=None):
+    """A run_trials-like dict with only what consistency.summary reads: for each method, NEES
+    of errors |scale e|^2 with e correlated in time (AR(1), a = 0.9) and shared between the two
+    quadrotors (half the variance common), N(0, I) marginally; one 60-step occlusion of each
+    quadrotor, its start jittered over 20 steps between trials (filter-known); sums after
+    the burn-in as per_trial."""
+    scales = scales or {}
+    a = 0.9
+    t = np.arange(1, steps + 1)
+    after = (t > burn)[None, :, None]
+    start = np.array([150, 260])[:n] + rng.integers(0, 20, size=(trials, 1, n))  # jittered, as the study's
+    occ = (t[None, :, None] >= start) & (t[None, :, None] < start + 60)
+    vis = ~occ
+    res = {"diag": dict(n_after=np.broadcast_to(after, vis.shape).sum(1).astype(float),
+                        n_vis=(vis & after).sum(1).astype(float), n_occ=(occ & after).sum(1).astype(float),
+                        visible_t=vis[:, every - 1::every])}
+    for m in study.ALL:
+        e = np.empty((trials, steps, n, 2))
+        c, x = rng.standard_normal((trials, 1, 2)), rng.standard_normal((trials, n, 2))
+        for k in range(steps):
+            c = a * c + np.sqrt(1 - a * a) * rng.standard_normal((trials, 1, 2))
+            x = a * x + np.sqrt(1 - a * a) * rng.standard_normal((trials, n, 2))
+            e[:, k] = np.sqrt(0.5) * (c + x)
+        nees = np.sum((scales.get(m, 1.0) * e) ** 2, -1)
+        res[m] = dict(nees_sum=(nees * after).sum(1), nees_vis=(nees * (vis & after)).sum(1),
+                      nees_occ=(nees * (occ & after)).sum(1), nees_t=nees[:, every - 1::every])
+    return res
+
+
+def test_consistency_summary_against_an_independent_computation_on_synthetic_nees():
+    """Synthetic NEES through the study's consistency summary (60 trials x 400 steps, two
+    quadrotors sharing half their error, correlation time ~10 steps). Checked against a
+    direct computation (the t interval of per-trial time means; the delta-method variance
+    of the occluded ratio; per-instant chi-square bounds and coverage), and: consistent
+    errors give an ANEES within 3 standard errors of 2 in every phase (a 0.3 % false alarm
+    each) and a per-instant coverage within its stated tolerance of 0.95; errors scaled by
+    1.5 (NEES x 2.25, tens of standard errors off) are optimistic in every phase and by 1/1.5
+    pessimistic, and their coverage fails on that side."""
+    from scipy import stats
+
+    from circumnav_jax.studies.dkf_occlusion import consistency
+
+    ok, opt, pes = study.ALL[0], study.ALL[1], study.ALL[2]
+    res = _synthetic_run(np.random.default_rng(7), scales={opt: 1.5, pes: 1 / 1.5})
+    s = consistency.summary(res, burn_in_steps=100, record_every=2)
+    M = 60
+    dg = res["diag"]
+    for m in study.ALL:
+        per_trial = res[m]["nees_sum"].sum(1) / dg["n_after"].sum(1)
+        h = stats.t.ppf(0.975, M - 1) * per_trial.std(ddof=1) / np.sqrt(M)
+        c = s["consistency"][m]["all"]
+        assert np.isclose(c["anees"], per_trial.mean()) and np.allclose(c["ci"], [per_trial.mean() - h, per_trial.mean() + h])
+        assert s["anees_ci"][m] == c["ci"] and s["consistent"][m] == (c["verdict"] == "consistent")
+        S, n = res[m]["nees_occ"].sum(1), dg["n_occ"].sum(1)
+        R = S.sum() / n.sum()
+        cv = np.cov(S, n)
+        se = np.sqrt((cv[0, 0] - 2 * R * cv[0, 1] + R * R * cv[1, 1]) / M) / n.mean()
+        assert np.allclose(s["consistency"][m]["occluded"]["ci"], [R - stats.t.ppf(0.975, M - 1) * se,
+                                                                   R + stats.t.ppf(0.975, M - 1) * se])
+    # per instant, all phase, quadrotor 2, independently: instants from index 100 // 2 = 50 on
+    lo, hi = stats.chi2.ppf([0.025, 0.975], 2 * M) / M
+    assert np.allclose(s["anees_bounds"], [lo, hi])
+    an = res[ok]["nees_t"][:, 50:, 1].mean(0)
+    assert np.isclose(s["instant_coverage"][ok]["all"][1]["coverage"], np.mean((an >= lo) & (an <= hi)))
+    for ph in consistency.PHASES:
+        c = s["consistency"][ok][ph]
+        se = (c["ci"][1] - c["ci"][0]) / (2 * stats.t.ppf(0.975, M - 1))
+        assert abs(c["anees"] - 2.0) < 3 * se, (ph, c)
+        assert s["consistency"][opt][ph]["verdict"] == "optimistic" and s["consistency"][pes][ph]["verdict"] == "pessimistic"
+        for q in range(2):
+            cov = s["instant_coverage"]
+            assert cov[ok][ph][q]["ok"], (ph, q, cov[ok][ph][q])
+            assert cov[opt][ph][q]["above"] > 0.9 and cov[pes][ph][q]["below"] > 0.9, ph
+
+
+def _rows(report, section):
+    """{first cell: [cells]} of the first table after the line ``section``."""
+    lines = report.split("\n")
+    i = lines.index(section)
+    out = {}
+    for line in lines[i + 1:]:
+        if line.startswith("|") and not line.startswith("|---"):
+            cells = [c.strip() for c in line.strip("|").split("|")]
+            out[cells[0]] = cells
+        elif out and not line.startswith("|"):
+            break
+    return out
+
+
+def test_small_study_report_states_the_measured_consistency(tmp_path):
+    """4 trials x 45 s (10 s burn-in). Content, not keys: the report's tables and verdict
+    sentences are the JSON's numbers; every verdict is the CI's position relative to 2; the
+    paper's literal DKF is optimistic (its pooled ANEES is ~25 / ~90 at 500 trials, the lower
+    CI limit far above 2 even at 4 trials: measured 11.8 / 78); the CI-DKF beats it while
+    occluded (measured 0.40 vs 0.49 m still, 0.47 vs 1.05 m walking at this size, 0.33 vs
+    0.42 / 0.34 vs 0.75 m at 500 trials); the oracle is best while occluded; RMSEs positive."""
+    from circumnav_jax.experiment import metrics
+    from circumnav_jax.studies.dkf_occlusion import report as rep
+
     sc = Scenario(n_agents=2, n_steps=450, dt=0.1, burn_in_s=10.0, record_every=2)
     s = study.run(study.StudyConfig(trials=4, sensitivity_trials=2, progress=False), out_dir=str(tmp_path),
                   scenario=sc)
     out = study.main_summary(s)
-    for k in ("rmse_visible", "rmse_occluded", "anees"):
-        assert set(study.METHODS) <= set(out[k]) and set(study.METHODS) <= set(out["walking"][k])
-        assert all(np.isfinite(v) for v in out[k].values())
-    lo, hi = out["anees_bounds"]
-    assert 0 < lo < 2 < hi and 0 < out["indirect_share"] < 1
-    assert set(out["visible_diff_event_minus_always"]) >= {"mean", "ci"} and out["seconds"] > 0
+    text = (tmp_path / "report.md").read_text()
+    for variant, v, top in (("still", s["variants"]["still"], out), ("walking", s["variants"]["walking"], out["walking"])):
+        assert set(study.ALL) <= set(top["anees"]) and set(study.ALL) <= set(top["anees_ci"])
+        assert np.allclose(v["anees_bounds"], metrics.chi2_mean_bounds(2, 4))  # per instant, 4 trials
+        for m in study.ALL:
+            assert v["rmse_visible"][m] > 0 and v["rmse_occluded"][m] > 0
+            for ph in ("all", "visible", "occluded"):
+                c = v["consistency"][m][ph]
+                assert c["trials"] == 4 and c["verdict"] == metrics.consistency_verdict(*c["ci"], 2)
+            c = v["consistency"][m]["all"]
+            assert top["anees"][m] == c["anees"] == v["anees"][m] and top["anees_verdict"][m] == c["verdict"]
+        assert v["consistency"]["event_dkf"]["all"]["verdict"] == "optimistic"
+        occ = v["rmse_occluded"]
+        assert occ["ci_dkf"] < occ["event_dkf"] and occ["centralized_kf"] == min(occ[m] for m in study.METHODS)
+        # the report's tables are these numbers
+        title = "## Stationary target" if variant == "still" else "## Walking target (0.5 m/s, turns while hidden)"
+        rows = _rows(text, title)
+        for m in study.ALL:
+            cells, c = rows[study.LABELS[m]], v["consistency"][m]["all"]
+            assert float(cells[1].split()[0]) == round(v["rmse_visible"][m], 3)
+            assert float(cells[2].split()[0]) == round(v["rmse_occluded"][m], 3)
+            assert cells[3] == f"{c['anees']:.3g} [{c['ci'][0]:.3g}, {c['ci'][1]:.3g}]" and cells[4] == c["verdict"]
+        rows = _rows(text, "Stationary target:" if variant == "still" else "Walking target:")
+        for m in study.ALL:
+            cells = rows[study.LABELS[m]]
+            for j, ph in enumerate(("all", "visible", "occluded"), start=1):
+                assert cells[j].endswith(v["consistency"][m][ph]["verdict"])
+            assert cells[4].startswith(f"{v['instant_coverage'][m]['all'][0]['coverage']:.2f}")
+        # the discussion's sentences carry the measured verdicts
+        assert rep.pooled_text(v["consistency"]["ci_dkf"]["all"]) + f" ({variant})" in text
+        assert rep.pooled_text(v["consistency"]["event_dkf"]["all"]) + f" ({variant})" in text
+    assert "bounds for the average of" not in text  # the old pooled chi-square claim is gone
     for f in s["figures"]:
         assert (tmp_path / f).stat().st_size > 0
-    assert "fig7_still.png" in s["figures"] and "error_since_occlusion.png" in s["figures"]
-    assert (tmp_path / "report.md").read_text().count("|") > 50
+    assert {"fig7_still.png", "error_since_occlusion.png", "anees.png", "anees_vs_time.png"} <= set(s["figures"])

@@ -16,7 +16,8 @@ UWB/VIO, and the target filters on its stereo measurement and the neighbour's me
 * ``event_dkf`` -- the paper's event-triggered DKF, literally (eq:direct_measure ... eq:updateDKF);
 * ``always_fuse_dkf`` -- neighbours' indirect measurements fused at every step;
 * ``ci_dkf`` -- the paper's trigger with covariance intersection for the indirect measurement and
-  the consensus (this project's consistent variant);
+  the consensus (this project's variant: it never counts the neighbour's information twice;
+  how consistent it is, is measured, see ``consistency``);
 * ``local_kf`` -- own measurements only;
 * ``centralized_kf`` -- the oracle with every quadrotor's true position (the lower bound);
 * diagnostics ``event_dkf_true_rel`` and ``always_fuse_dkf_true_rel``: the same filters fed
@@ -29,7 +30,8 @@ position entries 1e-5); epsilon = 0.5 (the paper gives only 0 < epsilon < 1). Ne
 tuned to favour any method. Metrics exclude 30 s of burn-in (the relative filters start at
 xhat_0 = 0, as in the paper, and converge in about a revolution).
 
-Modules: ``setup`` (constants, configuration, scenario), ``per_trial`` (one trial), ``report``
+Modules: ``setup`` (constants, configuration, scenario), ``per_trial`` (one trial),
+``consistency`` (time-pooled ANEES CIs over trials and per-instant coverage), ``report``
 (figures and REPORT.md), ``study`` (the study: trials, summary, outputs), ``sweep`` (its sweep
 adapter). The trial and the report read the setup, never each other.
 """

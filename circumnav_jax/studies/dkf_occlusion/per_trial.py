@@ -114,6 +114,7 @@ def trial(key, params: Params, ol: OpenLoopParams, dkfp: DkfParams, scenario: Sc
             nees_sum=jnp.sum(nees * wa, 0), nees_vis=jnp.sum(nees * wv, 0), nees_occ=jnp.sum(nees * wo, 0),
             sse_since=jnp.einsum("tn,tnb->b", e2, onehot),
             err_t=jnp.sqrt(e2[every - 1::every]).astype(jnp.float32),
+            nees_t=nees[every - 1::every].astype(jnp.float32),  # per-instant consistency (consistency.py)
         )
     j_sees = vis[:, nbr[:, 0]]  # the (first) neighbour sees the target
     w_ind = (occ & j_sees & after).astype(dtype)

@@ -102,21 +102,43 @@ def write_figures(out_dir, raw, results, scenario) -> list[str]:
     axes[0].legend(fontsize=7)
     files.append(save(fig, out_dir, "error_since_occlusion.png"))
 
-    # ANEES with bounds
+    # time-pooled ANEES with 95 % CIs over trials (no chi-square band: the steps and the
+    # quadrotors of one trial are correlated, see consistency.py)
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5), sharey=True)
     for ax, variant in zip(axes, VARIANTS):
         s = results[variant]
         v = np.array([s["anees"][m] for m in ALL])
-        ax.bar(x, v, 0.6, color=[COLORS[m] for m in ALL], alpha=0.75)
-        lo, hi = s["anees_bounds"]
-        ax.axhspan(lo, hi, color="gray", alpha=0.4, label="95 % chi-square bounds")
-        ax.axhline(2.0, color="k", lw=0.6)
+        ci = np.array([s["anees_ci"][m] for m in ALL])
+        ax.bar(x, v, 0.6, yerr=[v - ci[:, 0], ci[:, 1] - v], capsize=3, color=[COLORS[m] for m in ALL], alpha=0.75)
+        ax.axhline(2.0, color="k", ls="--", lw=0.8, label="2 (consistent, 2 dof)")
         ax.set_yscale("log")
         ax.set_xticks(x)
         ax.set_xticklabels([m.replace("_", "\n", 1) for m in ALL], fontsize=7)
-        ax.set_title(f"{variant} target: position ANEES (2 dof)")
+        ax.set_title(f"{variant} target: time-pooled position ANEES, 95 % CI over trials", fontsize=9)
     axes[0].legend(fontsize=8)
     files.append(save(fig, out_dir, "anees.png"))
+
+    # per-instant ANEES over trials (quadrotor 1) with the per-instant chi-square bounds
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5), sharey=True)
+    for ax, variant in zip(axes, VARIANTS):
+        res = raw[variant]
+        n_t = res["event_dkf"]["nees_t"].shape[1]
+        t = (np.arange(n_t) + 1) * every * scenario.dt
+        occ_frac = 1.0 - res["diag"]["visible_t"][:, :, 0].mean(0)
+        ax.fill_between(t, 1e-2, np.where(occ_frac > 0.5, 1e4, 1e-2), color="0.88", lw=0,
+                        label="quad 1 occluded (most trials)")
+        for m in METHODS:
+            ax.plot(t, res[m]["nees_t"][:, :, 0].mean(0), color=COLORS[m], lw=0.8, label=LABELS[m])
+        lo, hi = results[variant]["anees_bounds"]
+        ax.axhspan(lo, hi, color="gray", alpha=0.4, label="95 % bounds per instant, chi2(2M)/M")
+        ax.axvline(scenario.burn_in_s, color="gray", ls="--", lw=0.8)
+        ax.set_yscale("log")
+        ax.set_ylim(0.3, 300)
+        ax.set_xlabel("time (s)")
+        ax.set_title(f"{variant} target: quadrotor 1's ANEES over trials, per instant", fontsize=9)
+    axes[0].set_ylabel("ANEES (position, 2 dof)")
+    axes[0].legend(fontsize=6, ncol=2)
+    files.append(save(fig, out_dir, "anees_vs_time.png"))
 
     # sensitivity of the literal DKF to epsilon and Q (if run)
     sens = results["walking"].get("sensitivity")
@@ -142,15 +164,52 @@ def _f(v, nd=3):
     return f"{v:.{nd}f}"
 
 
+def _g(v):
+    return f"{v:.3g}"
+
+
+def pooled_text(c) -> str:
+    """A time-pooled ANEES entry as the report prints it: '2.18 [2.12, 2.25], above 2: optimistic'."""
+    where = {"optimistic": "above 2: optimistic", "pessimistic": "below 2: pessimistic",
+             "consistent": "contains 2: consistent"}.get(c["verdict"], c["verdict"])
+    return f"{_g(c['anees'])} [{_g(c['ci'][0])}, {_g(c['ci'][1])}], {where}"
+
+
+def _cell(c) -> str:
+    return f"{_g(c['anees'])} [{_g(c['ci'][0])}, {_g(c['ci'][1])}] {c['verdict']}"
+
+
+def _cov(per_quad) -> str:
+    """Per-instant coverage per quadrotor, 'q1 / q2 (tolerance)', with the side it fails on."""
+    if not per_quad or per_quad[0]["instants"] == 0:
+        return "-"
+    parts = []
+    for c in per_quad:
+        side = "" if c["ok"] else (f" ({c['above']:.2f} above)" if c["above"] >= c["below"] else f" ({c['below']:.2f} below)")
+        parts.append(f"{c['coverage']:.2f}{side}")
+    tol = max(c["tolerance"] for c in per_quad)
+    return " / ".join(parts) + f"; 0.95 +- {tol:.2f}"
+
+
 def _table(s, methods):
-    lines = ["| method | RMSE visible [95 % CI] | RMSE occluded [95 % CI] | ANEES (visible / occluded) | consistent |",
+    lines = ["| method | RMSE visible [95 % CI] | RMSE occluded [95 % CI] | ANEES [95 % CI over trials] | verdict |",
              "|---|---|---|---|---|"]
     for m in methods:
         v, vc = s["rmse_visible"][m], s["rmse_visible_ci"][m]
         o, oc = s["rmse_occluded"][m], s["rmse_occluded_ci"][m]
+        c = s["consistency"][m]["all"]
         lines.append(f"| {LABELS[m]} | {_f(v)} [{_f(vc[0])}, {_f(vc[1])}] | {_f(o)} [{_f(oc[0])}, {_f(oc[1])}] | "
-                     f"{s['anees'][m]:.3g} ({s['anees_visible'][m]:.3g} / {s['anees_occluded'][m]:.3g}) | "
-                     f"{'yes' if s['consistent'][m] else 'no'} |")
+                     f"{_g(c['anees'])} [{_g(c['ci'][0])}, {_g(c['ci'][1])}] | {c['verdict']} |")
+    return lines
+
+
+def _consistency_table(s, methods):
+    lines = ["| method | ANEES all steps | ANEES visible | ANEES occluded | per-instant coverage, all | "
+             "per-instant coverage, occluded |", "|---|---|---|---|---|---|"]
+    for m in methods:
+        c, cv = s["consistency"][m], s["instant_coverage"][m]
+        lines.append(f"| {LABELS[m]} | {_cell(c['all'])} | {_cell(c['visible'])} | {_cell(c['occluded'])} | "
+                     f"{_cov(cv['all'])} | {_cov(cv['occluded'])} |")
     return lines
 
 
@@ -175,10 +234,21 @@ def write_report(out_dir, summary, scenario) -> str:
         f"All target filters share Q_i0 = diag({', '.join(f'{q:.3g}' for q in s['dkf_q'])}) (velocity entries matched to "
         f"the simulated 0.2 m/s^2 and 0.05 m/s^2 disturbances) and epsilon = {s['epsilon']}; nothing was tuned per method.",
         "",
-        f"RMSE is over steps (pooled over both quadrotors) with 95 % CIs over trials. ANEES is the mean position NEES "
-        f"(2 dof) over trials, quadrotors and steps; the bounds [{lo:.3f}, {hi:.3f}] are the two-sided 95 % chi-square "
-        f"bounds for the average of {s['trials']} x 2 independent NEES values at one time step (Bar-Shalom); a method "
-        "outside them is inconsistent.",
+        "RMSE is over steps (pooled over both quadrotors) with 95 % CIs over trials.",
+        "",
+        "Consistency (position NEES, 2 dof). *Time-pooled*: the ANEES is the mean NEES over the steps after "
+        "burn-in, both quadrotors and all trials; its 95 % CI is a t interval over the independent trials (ratio "
+        "estimator). The trial is the unit because a filter's error persists over many steps and the two quadrotors "
+        "watch the same target and exchange estimates: chi-square bounds for the mean of trials x quadrotors x steps "
+        "independent values would be far too narrow and are not used. Verdict: *consistent* if 2 lies inside the CI, "
+        "*optimistic* if the CI lies above 2 (errors larger than the filter's covariance says), *pessimistic* if "
+        "below. *Per instant*: one quadrotor's NEES at one instant over the trials are independent, so "
+        f"chi2(2 M)/M bounds [{lo:.3f}, {hi:.3f}] (M = {s['trials']}) hold at each instant; the coverage is the "
+        "share of the recorded instants after burn-in inside them (quadrotor 1 / quadrotor 2), expected 0.95 within "
+        "the stated binomial tolerance (on an effective number of instants, since neighbouring instants are "
+        "correlated); where it fails, the share above (optimistic) or below (pessimistic) the bounds is given. "
+        "Visible / occluded: the steps on which the quadrotor sees / does not see the target (per instant: the "
+        "trials in that phase, at instants where at least half are).",
         "",
         "## Stationary target",
         "",
@@ -187,6 +257,16 @@ def write_report(out_dir, summary, scenario) -> str:
         "## Walking target (0.5 m/s, turns while hidden)",
         "",
         *_table(wk, ALL),
+        "",
+        "## Consistency by phase: time-pooled ANEES [95 % CI over trials] and per-instant coverage",
+        "",
+        "Stationary target:",
+        "",
+        *_consistency_table(st, ALL),
+        "",
+        "Walking target:",
+        "",
+        *_consistency_table(wk, ALL),
         "",
         "## What the issue asks, as measured",
         "",
@@ -223,11 +303,15 @@ def write_report(out_dir, summary, scenario) -> str:
     sens = st.get("sensitivity") or wk.get("sensitivity")
     if sens:
         lines += ["## Sensitivity of the walking-target result (literal DKF vs covariance intersection)", "",
-                  "| setting | trials | event DKF occluded | event DKF ANEES | CI DKF occluded | CI DKF ANEES | local KF occluded |",
+                  "| setting | trials | event DKF occluded | event DKF ANEES [95 % CI] | CI DKF occluded | "
+                  "CI DKF ANEES [95 % CI] | local KF occluded |",
                   "|---|---|---|---|---|---|---|"]
         for n, v in sens.items():
-            lines.append(f"| {n} | {v['trials']} | {_f(v['rmse_occluded']['event_dkf'])} | {v['anees']['event_dkf']:.3g} | "
-                         f"{_f(v['rmse_occluded']['ci_dkf'])} | {v['anees']['ci_dkf']:.3g} | {_f(v['rmse_occluded']['local_kf'])} |")
+            ae, ac = v["anees_ci"]["event_dkf"], v["anees_ci"]["ci_dkf"]
+            lines.append(f"| {n} | {v['trials']} | {_f(v['rmse_occluded']['event_dkf'])} | {_g(v['anees']['event_dkf'])} "
+                         f"[{_g(ae[0])}, {_g(ae[1])}] {v['anees_verdict']['event_dkf']} | "
+                         f"{_f(v['rmse_occluded']['ci_dkf'])} | {_g(v['anees']['ci_dkf'])} [{_g(ac[0])}, {_g(ac[1])}] "
+                         f"{v['anees_verdict']['ci_dkf']} | {_f(v['rmse_occluded']['local_kf'])} |")
         lines.append("")
     lines += ["## Figures", ""]
     for f in s.get("figures", []):
@@ -239,24 +323,56 @@ def write_report(out_dir, summary, scenario) -> str:
     return path
 
 
+def _verdict_list(v, verdict):
+    return ", ".join(LABELS[m] for m in ALL if v["consistency"][m]["all"]["verdict"] == verdict) or "none"
+
+
+def _mixed(s) -> str:
+    """Filters whose pooled verdict is optimistic while most instants lie below the per-instant
+    bounds (quadrotor 1): the time average is carried by a minority of instants."""
+    out = []
+    for v in VARIANTS:
+        for m in ALL:
+            c, q = s["variants"][v]["consistency"][m]["all"], s["variants"][v]["instant_coverage"][m]["all"][0]
+            if c["verdict"] == "optimistic" and q["below"] > q["above"]:
+                out.append(f"{LABELS[m]} ({v}: {q['below']:.2f} of the instants below, {q['above']:.2f} above)")
+    if not out:
+        return ""
+    return ("Optimistic on the time average although most instants lie below the per-instant bounds (quadrotor 1), "
+            "so a minority of instants carries the average (see the per-instant ANEES figure): "
+            + "; ".join(out) + ". ")
+
+
 def _discussion(s) -> str:
     st, wk = s["variants"]["still"], s["variants"]["walking"]
-    cons = {v: [LABELS[m] for m in ALL if s["variants"][v]["consistent"][m]] for v in VARIANTS}
     pv = st["paired"]["visible_event_minus_always"]
     ptr = st["paired"]["visible_event_minus_always_true_rel"]
+    lifted = [LABELS[m] for m in ALL if wk["anees"][m] > st["anees"][m]]
+    lifted = ("every ANEES" if len(lifted) == len(ALL) else
+              f"the ANEES of {', '.join(lifted)}" if lifted else "no ANEES")
+    cen = st["consistency"]["centralized_kf"]["all"]
+    if cen["verdict"] == "pessimistic":
+        oracle = (f"The oracle on the still target: {pooled_text(cen)}; the shared Q_i0 includes the "
+                  "quadrotors' 0.2 m/s^2 disturbance, which its target state does not have.")
+    else:
+        oracle = f"The oracle on the still target: {pooled_text(cen)}."
+    ed = {v: s["variants"][v]["consistency"]["event_dkf"]["all"] for v in VARIANTS}
     text = [
         "### Discussion",
         "",
-        f"* **Consistency.** Inside the ANEES bounds: {', '.join(cons['still']) or 'none'} (still target); "
-        f"{', '.join(cons['walking']) or 'none'} (walking target); every other method is inconsistent. "
+        "* **Consistency** (time-pooled ANEES over all steps after burn-in, 95 % CI over trials; the tables above "
+        "give every phase and the per-instant coverage). "
+        f"Consistent (2 inside the CI): {_verdict_list(st, 'consistent')} (still); "
+        f"{_verdict_list(wk, 'consistent')} (walking). Optimistic: {_verdict_list(st, 'optimistic')} (still); "
+        f"{_verdict_list(wk, 'optimistic')} (walking). Pessimistic: {_verdict_list(st, 'pessimistic')} (still); "
+        f"{_verdict_list(wk, 'pessimistic')} (walking). "
         "The walking target's turns (about 0.4 m/s^2 for 2 s) are manoeuvres no filter models (Q_i0 covers the jitter "
-        "and the quadrotors' disturbance), which lifts every ANEES in that variant. The oracle sits below the bounds on "
-        "the still target because the shared Q_i0 includes the quadrotors' 0.2 m/s^2 disturbance, which its target state "
-        "does not have (over-conservative). The paper's update (eq:updateDKF) adds the neighbour's whole "
+        f"and the quadrotors' disturbance); walking is above still for {lifted}. {_mixed(s)}{oracle} "
+        "The paper's update (eq:updateDKF) adds the neighbour's whole "
         "prior information sum_j (P^j)^-1 to its own every step, while the neighbour's prior already contains this "
         "agent's information from the step before (DESIGN pitfall 5): the information is counted again and again, "
-        f"P^+ collapses to about the size of Q_i0, and the ANEES is {st['anees']['event_dkf']:.0f} (still) and "
-        f"{wk['anees']['event_dkf']:.0f} (walking). An over-confident filter gives its own measurements little weight, "
+        f"P^+ collapses to about the size of Q_i0, and the ANEES is {pooled_text(ed['still'])} (still) and "
+        f"{pooled_text(ed['walking'])} (walking). An over-confident filter gives its own measurements little weight, "
         "so after the target turns it lags: this, not the trigger, is why the literal DKF misses 0.5 m in the walking "
         f"variant ({_f(wk['rmse_occluded']['event_dkf'])} m while occluded, {_f(wk['rmse_visible']['event_dkf'])} m even "
         f"while visible, against {_f(wk['rmse_visible']['local_kf'])} m for the local KF).",
@@ -268,11 +384,14 @@ def _discussion(s) -> str:
         "* **Covariance intersection** (ci_dkf: the paper's trigger; its own direct measurement by a Kalman update, "
         "the indirect measurement and the neighbour's indirect prior by covariance intersection, fast-CI weights "
         "~ 1/tr P). The indirect measurement's error is mostly the relative filter's, which changes slowly; fused by "
-        "Kalman updates at 10 Hz it would be counted as new information every step. CI never counts it twice, so it "
-        "errs on the conservative side while occluded (ANEES "
-        f"{st['anees_occluded']['ci_dkf']:.2f} still, {wk['anees_occluded']['ci_dkf']:.2f} walking) and stays below "
-        f"0.5 m ({_f(st['rmse_occluded']['ci_dkf'])} m still, {_f(wk['rmse_occluded']['ci_dkf'])} m walking); overall "
-        f"ANEES {st['anees']['ci_dkf']:.2f} (still) and {wk['anees']['ci_dkf']:.2f} (walking).",
+        "Kalman updates at 10 Hz it would be counted as new information every step. CI never counts it twice; it is "
+        "conservative only if its inputs are (the relative filter's covariance, the target model). Measured, while "
+        f"occluded: {pooled_text(st['consistency']['ci_dkf']['occluded'])} (still), "
+        f"{pooled_text(wk['consistency']['ci_dkf']['occluded'])} (walking); over all steps "
+        f"{pooled_text(st['consistency']['ci_dkf']['all'])} (still), {pooled_text(wk['consistency']['ci_dkf']['all'])} "
+        f"(walking). Its occluded RMSE is {_f(st['rmse_occluded']['ci_dkf'])} m (still) and "
+        f"{_f(wk['rmse_occluded']['ci_dkf'])} m (walking), against {_f(st['rmse_occluded']['event_dkf'])} m and "
+        f"{_f(wk['rmse_occluded']['event_dkf'])} m for the paper's DKF.",
         f"* **Local KF.** Coasting on u_i alone while the quadrotor's own 0.2 m/s^2 disturbance is unobserved, its "
         f"occluded RMSE is {_f(st['rmse_occluded']['local_kf'])} m for the still target and "
         f"{_f(wk['rmse_occluded']['local_kf'])} m for the walking one; see the error-since-occlusion figure for how it "

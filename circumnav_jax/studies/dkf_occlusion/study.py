@@ -1,4 +1,14 @@
-"""The dkf-occlusion study: runs both variants and the sensitivity runs and summarises them with paired statistics."""
+"""The dkf-occlusion study: runs both variants and the sensitivity runs and summarises them with paired statistics.
+
+Consistency keys (per variant, and for all steps at the top level): ``anees`` (time-pooled
+ratio estimate; also ``anees_visible`` / ``anees_occluded``), ``anees_ci`` (its 95 % t
+interval over trials), ``anees_verdict`` ("consistent" / "optimistic" / "pessimistic": the
+interval contains / lies above / lies below 2), ``consistent`` (verdict == "consistent"),
+``consistency`` (all three phases), ``instant_coverage`` (per-instant ANEES coverage per
+quadrotor and phase) and ``anees_bounds`` -- the chi2(2 M)/M bounds of ONE quadrotor's
+per-instant ANEES over the M trials, valid per instant only, never for the pooled
+``anees`` (see consistency.py).
+"""
 
 from __future__ import annotations
 
@@ -11,6 +21,7 @@ import numpy as np
 from circumnav_jax.experiment import metrics
 from circumnav_jax.experiment.montecarlo import compile_trials, default_chunk_size, run_trials
 from circumnav_jax.sim.scenario import Params, Scenario, default_params, validate
+from circumnav_jax.studies.dkf_occlusion import consistency
 from circumnav_jax.studies.dkf_occlusion.per_trial import trial
 from circumnav_jax.studies.dkf_occlusion.setup import (
     ALL,
@@ -34,7 +45,9 @@ def _paired(a, b):
     return metrics.paired_difference(a, b) if np.size(a) >= 2 else None
 
 
-def _variant_summary(res: dict, trials: int, n_agents: int) -> dict:
+def _variant_summary(res: dict, trials: int, n_agents: int, scenario: Scenario) -> dict:
+    """Per-variant summary: RMSE with CIs, ANEES and their consistency (consistency.py),
+    the filters' modes and the measurement diagnostics, and paired differences."""
     dg = res["diag"]
     s = {"rmse_visible": {}, "rmse_visible_ci": {}, "rmse_occluded": {}, "rmse_occluded_ci": {},
          "rmse_visible_per_quad": {}, "rmse_occluded_per_quad": {},
@@ -68,9 +81,9 @@ def _variant_summary(res: dict, trials: int, n_agents: int) -> dict:
             else:
                 ci.append([float("nan"), float("nan")])
         s["rmse_since_occlusion_ci"][m] = ci
-    s["anees_bounds"] = list(metrics.chi2_mean_bounds(2, trials * n_agents))
+    # consistency: CIs over trials for the time-pooled ANEES, per-instant bounds and coverage
+    s.update(consistency.summary(res, scenario.burn_in_steps, scenario.record_every))
     s["since_occlusion_steps"] = [int(x) for x in dg["n_since"].sum(0)]
-    s["consistent"] = {m: bool(s["anees_bounds"][0] <= s["anees"][m] <= s["anees_bounds"][1]) for m in ALL}
     s["indirect_share"] = float(dg["n_indirect"].sum() / n_after.sum())
     s["indirect_share_of_occluded"] = float(dg["n_indirect"].sum() / max(n_occ.sum(), 1))
     s["consensus_only_share"] = float(dg["n_consensus_only"].sum() / n_after.sum())
@@ -119,7 +132,7 @@ def run(config: StudyConfig = StudyConfig(), out_dir: str | None = None, scenari
         ol = variant_params(variant, scenario, params)
         res = run_trials(trial_fn, jax.random.fold_in(key, i), config.trials, params, ol, dkfp, compiled=compiled,
                          desc=f"dkf-occlusion/{variant}", progress=config.progress)
-        results[variant] = _variant_summary(res, config.trials, scenario.n_agents)
+        results[variant] = _variant_summary(res, config.trials, scenario.n_agents, scenario)
         raw[variant] = res
     if config.sensitivity_trials > 0:
         ns = min(config.sensitivity_trials, config.trials)
@@ -128,9 +141,9 @@ def run(config: StudyConfig = StudyConfig(), out_dir: str | None = None, scenari
         for j, (name, dp) in enumerate(_sensitivity_settings(dkfp).items()):
             r = run_trials(trial_fn, jax.random.fold_in(key, 100 + j), ns, params, ol, dp, compiled=compiled,
                            desc=f"sensitivity/{name}", progress=config.progress)
-            v = _variant_summary(r, ns, scenario.n_agents)
+            v = _variant_summary(r, ns, scenario.n_agents, scenario)
             sens[name] = {"trials": ns, "epsilon": float(dp.epsilon), "dkf_q": [float(x) for x in dp.q],
-                          **{k: v[k] for k in ("rmse_visible", "rmse_occluded", "anees")}}
+                          **{k: v[k] for k in ("rmse_visible", "rmse_occluded", "anees", "anees_ci", "anees_verdict")}}
         results["walking"]["sensitivity"] = sens
     seconds = time.perf_counter() - t0
     st, wk = results["still"], results["walking"]
@@ -148,9 +161,12 @@ def run(config: StudyConfig = StudyConfig(), out_dir: str | None = None, scenari
         "rmse_visible": {m: st["rmse_visible"][m] for m in ALL},
         "rmse_occluded": {m: st["rmse_occluded"][m] for m in ALL},
         "anees": {m: st["anees"][m] for m in ALL},
+        "anees_ci": st["anees_ci"],
+        "anees_verdict": st["anees_verdict"],
         "anees_bounds": st["anees_bounds"],
         "indirect_share": st["indirect_share"],
-        "walking": {k: wk[k] for k in ("rmse_visible", "rmse_occluded", "anees", "anees_bounds", "indirect_share")},
+        "walking": {k: wk[k] for k in ("rmse_visible", "rmse_occluded", "anees", "anees_ci", "anees_verdict",
+                                       "anees_bounds", "indirect_share")},
         "visible_diff_event_minus_always": {"mean": pv["mean"], "ci": pv["ci"], "p_value": pv["p_value"]},
         "local_over_event_occluded_walking": wk["paired"]["occluded_local_over_event_ratio"],
         "variants": results,

@@ -68,7 +68,7 @@ def write_figures(out_dir, res, example, scenario, anees_bounds, hyp) -> list[st
     fig, ax = plt.subplots(figsize=(8, 4.5))
     for m in METHODS:
         ax.plot(t, res[m]["nees_t"].mean(0), color=COLORS[m], label=LABELS[m])
-    ax.axhspan(anees_bounds[0], anees_bounds[1], color="gray", alpha=0.3, label="95 % chi-square bounds")
+    ax.axhspan(anees_bounds[0], anees_bounds[1], color="gray", alpha=0.3, label="95 % bounds per instant, chi2(2M)/M")
     ax.set_yscale("log")
     ax.set_xlabel("time (s)")
     ax.set_ylabel("ANEES (position, 2 dof)")
@@ -106,6 +106,32 @@ def _f(v, nd=3):
     return f"{v:.{nd}f}"
 
 
+def _g(v):
+    return f"{v:.3g}"
+
+
+def _anees(dm) -> str:
+    """'2.18 [2.12, 2.25] optimistic' from a methods_detail entry."""
+    ci = dm["anees_steady_ci"]
+    return f"{_g(dm['anees_steady'])} [{_g(ci[0])}, {_g(ci[1])}] {dm['anees_verdict']}"
+
+
+def pooled_text(dm) -> str:
+    """'2.18 [2.12, 2.25], above 2: optimistic' from a methods_detail entry."""
+    ci, v = dm["anees_steady_ci"], dm["anees_verdict"]
+    where = {"optimistic": "above 2: optimistic", "pessimistic": "below 2: pessimistic",
+             "consistent": "contains 2: consistent"}.get(v, v)
+    return f"{_g(dm['anees_steady'])} [{_g(ci[0])}, {_g(ci[1])}], {where}"
+
+
+def _cov(c) -> str:
+    """Per-instant coverage 'share (share above/below if it fails); 0.95 +- tolerance'."""
+    if c["instants"] == 0:
+        return "-"
+    side = "" if c["ok"] else (f" ({c['above']:.2f} above)" if c["above"] >= c["below"] else f" ({c['below']:.2f} below)")
+    return f"{c['coverage']:.2f}{side}; 0.95 +- {c['tolerance']:.2f}"
+
+
 def write_report(out_dir, s, scenario) -> str:
     d = s["methods_detail"]
     lines = [
@@ -117,8 +143,9 @@ def write_report(out_dir, s, scenario) -> str:
         "",
         "## Table I side by side",
         "",
-        "| method | paper RMSE (real flights, 10 trials) | RMSE whole run | RMSE steady | radial bias steady (m) | ANEES steady |",
-        "|---|---|---|---|---|---|",
+        "| method | paper RMSE (real flights, 10 trials) | RMSE whole run | RMSE steady | radial bias steady (m) "
+        "| ANEES steady [95 % CI over trials] | per-instant coverage |",
+        "|---|---|---|---|---|---|---|",
     ]
     for m in METHODS:
         paper = _f(PAPER_RMSE[m], 2) if m in PAPER_RMSE else "-"
@@ -126,13 +153,23 @@ def write_report(out_dir, s, scenario) -> str:
             f"| {LABELS[m]} | {paper} | {_f(d[m]['rmse'])} [{_f(d[m]['rmse_ci'][0])}, {_f(d[m]['rmse_ci'][1])}] "
             f"| {_f(d[m]['rmse_steady'])} [{_f(d[m]['rmse_steady_ci'][0])}, {_f(d[m]['rmse_steady_ci'][1])}] "
             f"| {_f(d[m]['radial_bias_steady'])} [{_f(d[m]['radial_bias_steady_ci'][0])}, {_f(d[m]['radial_bias_steady_ci'][1])}] "
-            f"| {_f(d[m]['anees_steady'], 2)} |"
+            f"| {_anees(d[m])} | {_cov(d[m]['instant_coverage'])} |"
         )
     lo, hi = s["anees_bounds"]
     lines += [
         "",
-        f"ANEES bounds (two-sided 95 %, chi-square with 2 x {s['trials']} dof, per time step): [{lo:.3f}, {hi:.3f}]. "
-        "The steady ANEES is the time average of the per-step ANEES.",
+        "Consistency (position NEES, 2 dof). The steady ANEES is time-pooled: the mean over trials of each trial's "
+        "time-mean NEES after the burn-in, with a 95 % t interval over the independent trials (the steps of one "
+        "trial are correlated, so chi-square bounds for trials x steps independent values would be far too narrow "
+        "and are not used). Verdict: consistent if 2 lies inside the interval, optimistic if it lies above 2 (errors "
+        "larger than the covariance says), pessimistic if below. Per instant, the NEES of the trials are independent: "
+        f"two-sided 95 % bounds chi2(2 x {s['trials']})/{s['trials']} = [{lo:.3f}, {hi:.3f}] hold at each time step "
+        "(the band of the ANEES-vs-time figure); the coverage is the share of the recorded steady instants inside "
+        "them, expected 0.95 within the stated binomial tolerance (on an effective number of instants, since "
+        "neighbouring instants are correlated), with the share above (optimistic) or below (pessimistic) where it "
+        "fails.",
+        "",
+        "Verdicts (steady ANEES): " + "; ".join(f"{LABELS[m]} {pooled_text(d[m])}" for m in METHODS) + ".",
         "",
         f"Measured ranking (steady RMSE, best first): {', '.join(LABELS[m] for m in s['ranking_steady'])}.",
         "",
@@ -165,12 +202,13 @@ def write_report(out_dir, s, scenario) -> str:
         "(2 x 0.01^2 = 2e-4 per axis). The modified KF uses it only to inflate R; the bias-compensated KF subtracts it, "
         "so it is run with the calibrated value. Both the other way round:",
         "",
-        "| variant | RMSE steady | radial bias steady |",
-        "|---|---|---|",
+        "| variant | RMSE steady | radial bias steady | ANEES steady [95 % CI over trials] | per-instant coverage |",
+        "|---|---|---|---|---|",
     ]
     for k in SENSITIVITY:
         v = s["sensitivity"][k]
-        lines.append(f"| {LABELS[k]} | {_f(v['rmse_steady'])} [{_f(v['rmse_steady_ci'][0])}, {_f(v['rmse_steady_ci'][1])}] | {_f(v['radial_bias_steady'])} |")
+        lines.append(f"| {LABELS[k]} | {_f(v['rmse_steady'])} [{_f(v['rmse_steady_ci'][0])}, {_f(v['rmse_steady_ci'][1])}] "
+                     f"| {_f(v['radial_bias_steady'])} | {_anees(d[k])} | {_cov(d[k]['instant_coverage'])} |")
     lines += ["", "## Why simulation and the paper's real flights differ: hypotheses tested", ""]
     lines.append("| noise model | " + " | ".join(LABELS[m] for m in METHODS) + " | ranking | RLS - modified KF (paired) |")
     lines.append("|---|" + "---|" * (len(METHODS) + 2))

@@ -1,4 +1,12 @@
-"""The relative-localization study: Table I, the hypotheses and the sensitivity runs, summarised."""
+"""The relative-localization study: Table I, the hypotheses and the sensitivity runs, summarised.
+
+Consistency keys: ``anees`` (steady, time-pooled: the mean over trials of each trial's
+time-mean NEES), ``anees_ci`` (its 95 % t interval over trials), ``anees_verdict``
+("consistent" / "optimistic" / "pessimistic": the interval contains / lies above / lies
+below 2), ``instant_coverage`` (share of the recorded steady instants whose per-instant
+ANEES lies inside ``anees_bounds``) and ``anees_bounds`` -- chi2(2 M)/M, the bounds of the
+per-instant ANEES over the M trials, valid per instant only (see :func:`_consistency`).
+"""
 
 from __future__ import annotations
 
@@ -26,8 +34,26 @@ from circumnav_jax.studies.relative_localization.setup import (
 __all__ = ["run", "main_summary"]
 
 
-def _summaries(res: dict) -> dict:
-    """Monte-Carlo summaries with CIs for every method."""
+def _consistency(r: dict, first_instant: int) -> dict:
+    """Position-NEES consistency of one method (2 dof), after the burn-in.
+
+    Time-pooled: each trial's steady time-mean NEES (``nees_steady``) is one independent
+    sample; :func:`metrics.pooled_anees` gives their mean (the steady ANEES) with a t
+    interval over trials and the verdict (2 inside / CI above 2: optimistic / below:
+    pessimistic). The steps of one trial are correlated, so chi-square bounds for trials x
+    steps independent values would be far too narrow (metrics module docstring). Per
+    instant: at each recorded instant after the burn-in the M trials' NEES are i.i.d., so
+    chi2(2 M)/M bounds hold there; ``instant_coverage`` is the share inside them with its
+    binomial tolerance (:func:`metrics.instant_coverage`).
+    """
+    p = metrics.pooled_anees(r["nees_steady"], 1, 2)
+    return {"anees_steady_ci": p["ci"], "anees_verdict": p["verdict"],
+            "instant_coverage": metrics.instant_coverage(np.asarray(r["nees_t"])[:, first_instant:], 2)}
+
+
+def _summaries(res: dict, first_instant: int) -> dict:
+    """Monte-Carlo summaries with CIs for every method (``first_instant``: the first recorded
+    instant after the burn-in)."""
     s = {}
     for name in _all_methods():
         r = res[name]
@@ -44,6 +70,7 @@ def _summaries(res: dict) -> dict:
             "radial_component_bias_steady": [float(cm[0]), float(clo[0]), float(chi[0])],
             "tangential_component_bias_steady": [float(cm[1]), float(clo[1]), float(chi[1])],
             "anees_steady": float(np.mean(r["nees_steady"])),
+            **_consistency(r, first_instant),
             "anis_steady": float(np.mean(r["nis_steady"])),
         }
     return s
@@ -69,8 +96,10 @@ def run(config: StudyConfig = StudyConfig(), out_dir: str | None = None, scenari
     compiled = compile_trials(trial_fn, 1, chunk)
     res = run_trials(trial_fn, key, config.trials, params, compiled=compiled, desc="relative-localization",
                      progress=config.progress)
-    summ = _summaries(res)
-    anees_bounds = metrics.chi2_mean_bounds(2, config.trials)
+    # recorded instant j is step (j + 1) record_every; "steady" steps are those after burn_in_steps
+    first_instant = scenario.burn_in_steps // scenario.record_every
+    summ = _summaries(res, first_instant)
+    anees_bounds = metrics.chi2_mean_bounds(2, config.trials)  # per instant (the ANEES-vs-time figure)
     paired = {
         "modified_kf_minus_kf_rmse_steady": metrics.paired_difference(
             np.sqrt(res["modified_kf"]["mse_steady"]), np.sqrt(res["kf"]["mse_steady"])),
@@ -92,13 +121,16 @@ def run(config: StudyConfig = StudyConfig(), out_dir: str | None = None, scenari
             **{k: np.asarray(v, np.asarray(params.noise.vio_sigma).dtype) for k, v in changes.items()}))
         r = run_trials(trial_fn, jax.random.fold_in(key, 10_000 + len(hyp)), nh, hp, compiled=compiled, desc=hname,
                        progress=config.progress)
-        hs = _summaries(r)
+        hs = _summaries(r, first_instant)
         ranking = sorted(METHODS, key=lambda m: hs[m]["rmse_steady"])
         hyp[hname] = {
             "description": HYPOTHESIS_TEXT[hname], "trials": nh,
             "rmse_steady": {m: hs[m]["rmse_steady"] for m in METHODS},
             "rmse_steady_ci": {m: hs[m]["rmse_steady_ci"] for m in METHODS},
             "radial_bias_steady": {m: hs[m]["radial_bias_steady"] for m in METHODS},
+            "anees": {m: hs[m]["anees_steady"] for m in METHODS},
+            "anees_ci": {m: hs[m]["anees_steady_ci"] for m in METHODS},
+            "anees_verdict": {m: hs[m]["anees_verdict"] for m in METHODS},
             "ranking_steady": ranking,
             "rls_minus_modified_kf_rmse_steady": metrics.paired_difference(
                 np.sqrt(r["rls"]["mse_steady"]), np.sqrt(r["modified_kf"]["mse_steady"])),
@@ -119,12 +151,16 @@ def run(config: StudyConfig = StudyConfig(), out_dir: str | None = None, scenari
         "radial_bias_steady": {m: summ[m]["radial_bias_steady"] for m in METHODS},
         "radial_bias_steady_ci": {m: summ[m]["radial_bias_steady_ci"] for m in METHODS},
         "anees": {m: summ[m]["anees_steady"] for m in METHODS},
+        "anees_ci": {m: summ[m]["anees_steady_ci"] for m in METHODS},
+        "anees_verdict": {m: summ[m]["anees_verdict"] for m in METHODS},
+        "instant_coverage": {m: summ[m]["instant_coverage"] for m in METHODS},
         "anees_bounds": list(anees_bounds),
         "anis": {m: summ[m]["anis_steady"] for m in METHODS},
         "ranking_steady": sorted(METHODS, key=lambda m: summ[m]["rmse_steady"]),
         "paired": paired,
         "radial_bias_cut_modified_vs_kf": radial_cut,
-        "sensitivity": {k: {kk: summ[k][kk] for kk in ("rmse_steady", "rmse_steady_ci", "radial_bias_steady")}
+        "sensitivity": {k: {kk: summ[k][kk] for kk in ("rmse_steady", "rmse_steady_ci", "radial_bias_steady",
+                                                        "anees_steady", "anees_steady_ci", "anees_verdict")}
                         for k in SENSITIVITY},
         "methods_detail": summ,
         "hypotheses": hyp,
