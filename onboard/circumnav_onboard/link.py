@@ -55,8 +55,17 @@ kept), or is ``own`` (our own id, e.g. looped back by multicast). Receiving neve
 A neighbour silent (no accepted packet) for longer than timeout_s (1.0 s, the simulator's
 CommParams.timeout_s) is dropped from :meth:`NeighbourLink.live_neighbours`; it reappears when
 it speaks again. A sender that was dropped may restart its sequence numbers (a reboot): its
-first packet after the timeout is accepted whatever its seq. The u32 seq does not wrap in
-practice (13 years at 10 Hz).
+first packet after the timeout is accepted whatever its seq, provided its timestamp is newer
+than that of the last packet accepted from it (a rebooted sender's clock has moved on; a
+replay of an old packet has not: ``out_of_order``, whatever max_age_s and timeout_s are). The
+u32 seq does not wrap in practice (13 years at 10 Hz).
+
+Replays: a captured genuine packet re-sent later is ``duplicate`` (the newest one again),
+``out_of_order`` (an older seq from a live sender, or an older timestamp after its timeout) or
+``late`` (older than max_age_s); none is accepted twice. ``record_accepted = n > 0`` keeps the
+last n accepted packets as (sender, seq, timestamp, receive time, first 16 hex digits of the
+packet's SHA-256) in ``accepted_record``, so that what was accepted can be checked against
+what the senders sent (the fault campaign does).
 
 Time is injectable: every method that needs the time takes ``now`` (seconds), defaulting to
 the link's ``clock()`` (``time.time`` unless given), so tests are deterministic.
@@ -71,7 +80,7 @@ import math
 import socket
 import struct
 import time
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass, field
 from typing import Callable, Iterable, Mapping
 
@@ -259,13 +268,15 @@ class NeighbourLink:
       timeout_s: a neighbour silent for longer than this is not in live_neighbours().
       clock: the local clock (seconds), used when ``now`` is not passed.
       sock: an already bound socket to use instead of creating one (tests, special setups).
+      record_accepted: keep the last n accepted packets in ``accepted_record`` (0: none).
     """
 
     def __init__(self, own_id: int, schema: Schema, *, bind: tuple[str, int] = ("0.0.0.0", 0),
                  peers: Iterable[tuple[str, int]] = (), multicast: tuple[str, int] | None = None,
                  interface: str = "0.0.0.0", ttl: int = 1, key: bytes | str | None = None,
                  max_age_s: float = 0.3, timeout_s: float = 1.0,
-                 clock: Callable[[], float] = time.time, sock: socket.socket | None = None):
+                 clock: Callable[[], float] = time.time, sock: socket.socket | None = None,
+                 record_accepted: int = 0):
         if not 0 <= int(own_id) <= 0xFFFF:
             raise ValueError(f"own_id out of u16 range: {own_id}")
         self.own_id = int(own_id)
@@ -284,6 +295,7 @@ class NeighbourLink:
         self.accepted = 0
         self.dropped_counts: Counter[str] = Counter()
         self._peers: dict[int, _Peer] = {}
+        self.accepted_record: deque | None = deque(maxlen=int(record_accepted)) if record_accepted > 0 else None
         if sock is None:
             sock = udp_socket(bind, multicast=self.multicast, interface=interface, ttl=ttl)
         sock.setblocking(False)
@@ -337,6 +349,9 @@ class NeighbourLink:
             self.dropped_counts[reason] += 1
             return None
         self.accepted += 1
+        if self.accepted_record is not None:
+            self.accepted_record.append((msg.sender, msg.seq, msg.timestamp, now,
+                                         hashlib.sha256(bytes(data)).hexdigest()[:16]))
         return msg
 
     def _admit(self, msg: Message, now: float) -> str | None:
@@ -348,11 +363,15 @@ class NeighbourLink:
         if -age > self.max_age_s:
             return "future"
         peer = self._peers.get(msg.sender)
-        if peer is not None and now - peer.last_heard <= self.timeout_s:
-            if msg.seq == peer.newest_seq:
-                return "duplicate"
-            if msg.seq < peer.newest_seq:
-                return "out_of_order"
+        if peer is not None:
+            if now - peer.last_heard <= self.timeout_s:
+                if msg.seq == peer.newest_seq:
+                    return "duplicate"
+                if msg.seq < peer.newest_seq:
+                    return "out_of_order"
+            elif msg.timestamp <= peer.message.timestamp:
+                # after the timeout any seq goes (a reboot), but not an old packet again
+                return "duplicate" if msg.seq == peer.newest_seq else "out_of_order"
         self._peers[msg.sender] = _Peer(msg.seq, now, msg)
         return None
 
@@ -404,7 +423,8 @@ def link_from_config(config: Mapping | str, *, clock: Callable[[], float] = time
 
     Keys: own_id, bind ("host:port"), peers (["host:port", ...]), multicast (null or
     {"group", "port", "interface", "ttl"}), hmac_key (string; null disables authentication),
-    max_age_s, timeout_s, max_neighbours (the default schema's M). Keys starting with "_" are
+    max_age_s, timeout_s, max_neighbours (the default schema's M), record_accepted (see
+    :class:`NeighbourLink`; default 0). Keys starting with "_" are
     comments. The public placeholder key is refused unless ``allow_placeholder_key``.
     ``overrides`` replace constructor arguments (e.g. ``schema=``, ``sock=``)."""
     if isinstance(config, str):
@@ -425,6 +445,7 @@ def link_from_config(config: Mapping | str, *, clock: Callable[[], float] = time
         max_age_s=float(cfg.get("max_age_s", 0.3)),
         timeout_s=float(cfg.get("timeout_s", 1.0)),
         clock=clock,
+        record_accepted=int(cfg.get("record_accepted", 0)),
     )
     kwargs.update(overrides)
     schema = kwargs.pop("schema", None) or default_schema(int(cfg.get("max_neighbours", 7)))

@@ -1,7 +1,17 @@
 """The companion computer's end of the MAVLink link to PX4 (:class:`Px4Link`): the
 connection, telemetry in ENU (:class:`Telemetry`), setpoints and commands.
 
-What is exchanged, and the robustness and time rules: see :mod:`.px4`.
+What is exchanged, and the robustness and time rules: see :mod:`.px4`. Telemetry is taken
+only from the autopilot (target system and component), finite, within physical bounds
+(:data:`MAX_POSITION_M`, :data:`MAX_SPEED_MPS`: else ``out_of_range``) and newer than the
+last accepted message of its stream (LOCAL_POSITION_NED, ODOMETRY and ATTITUDE each by its
+autopilot timestamp): an older or equal one (out of order, duplicated, replayed; also when it
+arrives after the telemetry has aged) is dropped as ``stale`` and changes nothing. A reboot
+of the autopilot restarts its clock: :data:`REBASE_AFTER` consecutive older messages of a
+stream, in order among themselves, are taken as the new time base (counted in ``rebased``).
+Over UDP, replies (setpoints, commands, our HEARTBEAT) go only to the addresses that sent a
+datagram with a message the link used (:func:`.mavlink_io.drain_messages`, ``on_datagram``):
+garbage or wrong messages from another port get none and cannot multiply them.
 """
 
 from __future__ import annotations
@@ -21,7 +31,7 @@ from .px4_modes import (ARM_FORCE_MAGIC, PX4_AUTO_SUB_LAND, PX4_AUTO_SUB_LOITER,
 from .px4_params import decode_param, encode_param
 from .px4_setpoint import type_mask_for
 
-__all__ = ["Telemetry", "Px4Link"]
+__all__ = ["Telemetry", "Px4Link", "MAX_POSITION_M", "MAX_SPEED_MPS", "REBASE_AFTER"]
 
 
 # -- telemetry --------------------------------------------------------------------------------
@@ -45,6 +55,9 @@ class Telemetry:
 
 
 _F32_MAX = float(np.finfo(np.float32).max)
+MAX_POSITION_M = 1.0e6  # |x|, |y|, |z| of the local position beyond this: not a position
+MAX_SPEED_MPS = 1.0e3  # |v| per axis beyond this: not a velocity
+REBASE_AFTER = 5  # consecutive in-order messages behind a stream's newest: the autopilot's clock restarted
 
 
 def _finite_f32(x: float) -> bool:
@@ -95,6 +108,9 @@ class Px4Link:
         self.received: Counter[str] = Counter()  # accepted messages by type
         self.ignored: Counter[str] = Counter()  # well-formed but unused, by type
         self.dropped: Counter[str] = Counter()  # rejected, by reason
+        self.rebased: Counter[str] = Counter()  # streams whose time base restarted (a reboot), by type
+        self._newest: dict[str, int] = {}  # stream -> newest accepted autopilot timestamp (ms)
+        self._behind: dict[str, tuple[int, int]] = {}  # stream -> (newest of the run behind it, its length)
         self.refused_non_finite = 0
         self.refused_bad_input = 0
         self.send_errors = 0
@@ -159,13 +175,20 @@ class Px4Link:
         """Read everything pending without blocking and update the state; the number of
         messages used. Never raises."""
         now = self._now(now)
-        used = 0
-        for m in drain_messages(self.conn, max_messages, self.dropped):
-            try:
-                used += self._handle(m, now)
-            except Exception:  # noqa: BLE001 - a message with unexpected contents
-                self.dropped["malformed"] += 1
-        return used
+        used = [0]
+
+        def use(msgs) -> bool:  # one datagram: its sender gets our replies if it gave us a message we used
+            n = 0
+            for m in msgs:
+                try:
+                    n += self._handle(m, now)
+                except Exception:  # noqa: BLE001 - a message with unexpected contents
+                    self.dropped["malformed"] += 1
+            used[0] += n
+            return n > 0
+
+        use(drain_messages(self.conn, max_messages, self.dropped, on_datagram=use))  # (a list: serial links)
+        return used[0]
 
     def handle_message(self, m, now: float | None = None) -> bool:
         """Apply one decoded pymavlink message (as poll does); True if it was used."""
@@ -200,6 +223,8 @@ class Px4Link:
             if not all(math.isfinite(c) for c in p + v):
                 self.dropped["non_finite"] += 1
                 return 0
+            if not self._plausible(p, v) or not self._newer("LOCAL_POSITION_NED", int(m.time_boot_ms)):
+                return 0
             self.telemetry.pos_enu = ned_to_enu(p)
             self.telemetry.vel_enu = ned_to_enu(v)
             self.telemetry.t_pos = now
@@ -210,6 +235,8 @@ class Px4Link:
             yaw, r = float(m.yaw), float(m.yawspeed)
             if not (math.isfinite(yaw) and math.isfinite(r)):
                 self.dropped["non_finite"] += 1
+                return 0
+            if not self._newer("ATTITUDE", int(m.time_boot_ms)):
                 return 0
             self.telemetry.psi_enu = yaw_ned_to_enu(yaw)
             self.telemetry.yaw_rate = -r  # clockwise about down -> counter-clockwise about up
@@ -249,12 +276,40 @@ class Px4Link:
         if not (np.all(np.isfinite(p)) and np.all(np.isfinite(v))):
             self.dropped["non_finite"] += 1
             return 0
+        if not self._plausible(p, v) or not self._newer("ODOMETRY", int(m.time_usec) // 1000):
+            return 0
         self.telemetry.pos_enu = ned_to_enu(p)
         self.telemetry.vel_enu = ned_to_enu(v)
         self.telemetry.t_pos = now
         self.telemetry.time_boot_ms_pos = int(m.time_usec // 1000) & 0xFFFFFFFF
         self.received["ODOMETRY"] += 1
         return 1
+
+    def _plausible(self, p, v) -> bool:
+        if max(abs(float(c)) for c in p) > MAX_POSITION_M or max(abs(float(c)) for c in v) > MAX_SPEED_MPS:
+            self.dropped["out_of_range"] += 1
+            return False
+        return True
+
+    def _newer(self, stream: str, t_ms: int) -> bool:
+        """True (and t_ms the stream's newest) if t_ms is after the stream's newest accepted
+        timestamp, or ends a run of REBASE_AFTER older, in-order ones (a restarted clock);
+        else counted as ``stale``."""
+        newest = self._newest.get(stream)
+        if newest is None or t_ms > newest:
+            self._newest[stream] = t_ms
+            self._behind.pop(stream, None)
+            return True
+        last, n = self._behind.get(stream, (None, 0))
+        n = n + 1 if last is not None and t_ms > last else 1
+        if n >= REBASE_AFTER:
+            self._newest[stream] = t_ms
+            self._behind.pop(stream, None)
+            self.rebased[stream] += 1
+            return True
+        self._behind[stream] = (t_ms, n)
+        self.dropped["stale"] += 1
+        return False
 
     def telemetry_age(self, now: float | None = None) -> tuple[float, float]:
         """(age of the position, age of the attitude) in seconds; inf before the first."""

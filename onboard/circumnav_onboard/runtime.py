@@ -56,6 +56,10 @@ Failsafes (each logged to the flight log and ``events`` with a reason, on entry 
 * a stale position also makes the setpoint velocity-only (no z position field: see _send);
 * ``neighbour_lost`` / ``neighbour_back``: the link's timeout (the step's own liveness
   re-derives N and G from the same silence);
+* ``log_write_failed`` / ``log_resumed``: the flight log cannot be written (a full disk) -> the
+  loop flies on without it, says so once on stderr, retries now and then (a ``log_gap``
+  record marks what was lost) and reports ``log_write_errors`` and ``log_disabled_at_step``
+  in its statistics (:class:`.runtime_stats.LogHealth`);
 * SIGINT/SIGTERM -> a vehicle still flown by the runtime: Hold (Land if refused); one in PX4's
   failsafe is left alone; statistics written, log closed. (``vehicle_mode``: PX4's mode changes.)
 
@@ -88,7 +92,7 @@ from .agent_core import (FORMATION, HOLD, MEAS, SEARCH, AgentCore, Command, _f64
                          _vectors, link_schema)
 from .artifacts import Artifacts, load_artifacts
 from .runtime_config import FAULT_HOOKS, FailsafeConfig, RuntimeConfig  # noqa: F401
-from .runtime_stats import _pct, _realtime  # noqa: F401 - _realtime importable from here (bench)
+from .runtime_stats import LogHealth, _pct, _realtime, runtime_stats  # noqa: F401 - _realtime: bench
 
 __all__ = ["FailsafeConfig", "RuntimeConfig", "AgentCore", "Command", "Runtime", "link_schema", "main"]
 
@@ -117,7 +121,8 @@ class Runtime:
                                                  "manifest_sha256": self.art.manifest_sha256,
                                                  "param_hash": self.art.manifest["param_hash"],
                                                  "n_agents": self.art.n_agents, "dt": self.art.dt,
-                                                 "format": "circumnav-flightlog/1"})
+                                                 "format": "circumnav-flightlog/1"}, on_error="flag")
+        self.log_health = LogHealth(self.log)  # a full disk: the loop flies on and says so
         self.core = AgentCore(self.art, cfg.agent_id, cfg.initial_positions, cfg.failsafe, self.log)
         if sched_note:
             self.core.event(clock(), "realtime_unavailable", sched_note)
@@ -404,6 +409,7 @@ class Runtime:
             c4 = time.perf_counter()
             core.flush_log()
             self.log_ms.append((time.perf_counter() - c4) * 1e3)
+            self.log_health.check(now, k, self.px4.setpoints_sent, core.event)
         if self.mode_exit.state == "idle" and self.streaming and core.persistent_fault(now):
             core.event(now, "persistent_fault", f"{sorted(core.active)} for {core.fs.persist_s:g} s: requesting Hold")
             self.handshake.hand_over(now)
@@ -463,24 +469,7 @@ class Runtime:
         return st
 
     def stats(self) -> dict:
-        lat, jit = self.latency_ms, self.jitter_ms
-        return {
-            "agent": self.cfg.agent_id, "ticks": self.ticks, "overruns": self.overruns, "scheduler": self.scheduler,
-            "step_latency_ms": {"p50": _pct(lat, 50), "p99": _pct(lat, 99), "max": max(lat) if lat else None},
-            "jitter_ms": {"p50": _pct(jit, 50), "p99": _pct(jit, 99), "max": max(jit) if jit else None},
-            "log_write_ms": {"p50": _pct(self.log_ms, 50), "p99": _pct(self.log_ms, 99)},
-            "phase_a_ms": {"p50": _pct([a for a, _ in self.phase_ms], 50), "p99": _pct([a for a, _ in self.phase_ms], 99)},
-            "phase_b_ms": {"p50": _pct([b for _, b in self.phase_ms], 50), "p99": _pct([b for _, b in self.phase_ms], 99)},
-            "warmup_latency_ms": self.art.warmup_latency_ms, "counts": self.core.counts,
-            "handshake": {"state": self.handshake.state, "reason": self.handshake.reason,
-                          "events": self.handshake.events, "seconds": self.handshake.seconds(),
-                          "failsafe_mode": self.handshake.failsafe_mode},
-            "mode_exit": {"state": self.mode_exit.state, "events": self.mode_exit.events},
-            "vehicle_mode": self.px4.vehicle_mode, "vehicle_armed": self.px4.armed, "streaming": self.streaming,
-            "link_dropped": dict(self.link.dropped_counts), "feed_dropped": dict(self.feed.dropped_counts),
-            "setpoints_sent": self.px4.setpoints_sent, "setpoints_refused": self.px4.refused_non_finite,
-            "stop_reason": self.stop_reason, "events": self.core.events,
-        }
+        return runtime_stats(self)
 
 
 def main(argv=None) -> int:
@@ -492,7 +481,8 @@ def main(argv=None) -> int:
         cfg = RuntimeConfig.from_dict(json.load(fh))
     rt = Runtime(cfg)
     st = rt.run()
-    print(json.dumps({k: st[k] for k in ("agent", "ticks", "overruns", "step_latency_ms", "jitter_ms")}), flush=True)
+    keys = ("agent", "ticks", "overruns", "step_latency_ms", "jitter_ms", "log_write_errors", "log_disabled_at_step")
+    print(json.dumps({k: st[k] for k in keys}), flush=True)
     return 0
 
 
