@@ -34,7 +34,7 @@ from scipy import stats
 
 __all__ = [
     "squared_error", "radial_error", "error_components", "nees_2d",
-    "mean_ci", "rmse_ci", "paired_difference", "chi2_mean_bounds", "fraction_inside",
+    "mean_ci", "rmse_ci", "paired_difference", "proportion_ci", "chi2_mean_bounds", "fraction_inside",
     "consistency_verdict", "pooled_anees", "instant_anees", "instant_coverage", "effective_sample_size",
 ]
 
@@ -94,6 +94,16 @@ def paired_difference(a, b, level: float = 0.95):
     m, lo, hi = mean_ci(d, level)
     p = stats.ttest_1samp(d, 0.0).pvalue if d.size > 1 else np.nan
     return {"mean": float(m), "ci": [float(lo), float(hi)], "p_value": float(p), "n": int(d.size)}
+
+
+def proportion_ci(successes: int, n: int, level: float = 0.95) -> tuple[float, float]:
+    """Exact (Clopper-Pearson) two-sided interval for a success probability from ``successes``
+    of ``n`` independent trials. Unlike the Wald interval p +- z sqrt(p(1-p)/n) it does not
+    collapse to a point at 0 or n successes (20 of 20 gives [0.832, 1])."""
+    from scipy import stats
+
+    r = stats.binomtest(int(successes), int(n)).proportion_ci(confidence_level=level, method="exact")
+    return float(r.low), float(r.high)
 
 
 def chi2_mean_bounds(dof: int, n_samples: int, level: float = 0.95):

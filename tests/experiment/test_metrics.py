@@ -169,3 +169,17 @@ def test_instant_coverage_of_consistent_errors_is_near_the_level_within_its_tole
     cov = np.array(cov)
     assert abs(cov.mean() - 0.95) < 3 * cov.std(ddof=1) / np.sqrt(cov.size), cov.mean()
     assert ok >= 90, ok
+
+
+def test_proportion_ci_is_exact_at_the_edges():
+    """Clopper-Pearson at n of n successes has the closed form lower = (alpha/2)^(1/n)
+    (and 0 of n upper = 1 - (alpha/2)^(1/n)); a Wald interval would give [1, 1] and [0, 0]."""
+    from circumnav_jax.experiment import metrics as mx
+
+    for n in (4, 20, 200):
+        lo, hi = mx.proportion_ci(n, n)
+        assert hi == 1.0 and abs(lo - 0.025 ** (1 / n)) < 1e-9
+        lo, hi = mx.proportion_ci(0, n)
+        assert lo == 0.0 and abs(hi - (1 - 0.025 ** (1 / n))) < 1e-9
+    lo, hi = mx.proportion_ci(10, 20)  # symmetric about 1/2
+    assert abs((lo + hi) - 1.0) < 1e-12 and lo < 0.5 < hi

@@ -1,5 +1,6 @@
 """Monte-Carlo engine: trial t is keyed by fold_in(key, t), so results do not depend on
-the chunk size (or padding of the last chunk); methods share noise draws."""
+the chunk size (or padding of the last chunk); the study's methods share noise draws
+(every method's numbers are those of the method run alone on the trial's measurements)."""
 
 import jax
 import numpy as np
@@ -23,6 +24,10 @@ def _trial(key, params):
     return out
 
 
+# one unbatched simulation, compiled once for the tests that rebuild a trial's measurements
+_simulate = jax.jit(lambda key, params: simulate_circle_pair(key, SC, params))
+
+
 @pytest.fixture(scope="module")
 def reference():
     return run_trials(_trial, jax.random.PRNGKey(3), 7, default_params(), chunk_size=7, progress=False)
@@ -30,6 +35,7 @@ def reference():
 
 @pytest.mark.parametrize("chunk", [1, 3, 4])
 def test_results_do_not_depend_on_chunk_size(reference, chunk):
+    """Chunks of 1, 3 and 4 trials (the last one padded) give the 7-chunk run's numbers."""
     # tolerance: identical per-trial programs; only the XLA vector width may differ
     # between chunk shapes, so allow last-bit rounding (1e-12 relative), not a different draw
     got = run_trials(_trial, jax.random.PRNGKey(3), 7, default_params(), chunk_size=chunk, progress=False)
@@ -38,20 +44,68 @@ def test_results_do_not_depend_on_chunk_size(reference, chunk):
 
 
 def test_trial_t_uses_fold_in(reference):
+    """Trial 5 of the run is the simulation of fold_in(key, 5) with each filter run on it by
+    itself (ranges and final states, 1e-12: separately compiled, unbatched programs), and
+    trial_keys(key, 2, 3)[1] is fold_in(key, 3)."""
     key = jax.random.PRNGKey(3)
-    one = _trial(jax.random.fold_in(key, 5), default_params())
-    np.testing.assert_allclose(np.asarray(one["kf"]), reference["kf"][5], rtol=1e-12, atol=1e-12)
+    params = default_params()
+    tr = _simulate(jax.random.fold_in(key, 5), params)
+    finals = jax.jit(lambda inp: {m: run_filter(make_filter(m, SC.dt), params.filt, inp, lambda s, i, e: s.x)[1][-1]
+                                  for m in ("kf", "modified_kf")})(tr.inputs)
+    np.testing.assert_allclose(np.asarray(tr.inputs.d), reference["d"][5], rtol=1e-12, atol=1e-12)
+    for m in ("kf", "modified_kf"):
+        np.testing.assert_allclose(np.asarray(finals[m]), reference[m][5], rtol=1e-12, atol=1e-12, err_msg=m)
     k = trial_keys(key, 2, 3)  # trials 2, 3, 4
     assert np.array_equal(np.asarray(k[1]), np.asarray(jax.random.fold_in(key, 3)))
 
 
-def test_different_trials_differ_and_methods_share_draws(reference):
+def test_different_trials_differ(reference):
+    """Distinct trials get distinct draws: the ranges of trials 0 and 1 differ."""
     assert not np.allclose(reference["d"][0], reference["d"][1])
-    # both methods consumed the same ranges: identical inputs -> same first-step prediction path
-    assert reference["kf"].shape == reference["modified_kf"].shape
+
+
+def test_study_methods_share_draws():
+    """Common random numbers in the relative-localization study's trial function, checked on
+    the draws themselves: for trials 0 and 1 of a run, every method's recorded estimates
+    equal that method run on its own on the measurements simulate_circle_pair(fold_in(key, t))
+    (1e-12: separately compiled programs), and the recorded truth and range error are those
+    of that simulation. So each method sees exactly trial t's draws, adding or removing a
+    method cannot change another's numbers, and the study's paired differences compare
+    methods on identical measurements. Control: fed trial 1's measurements, each method is
+    off trial 0's estimates by 0.46-0.68 m (measured), so the check tells draws apart; it
+    asserts > 1e-2 m."""
+    from circumnav_jax.studies.relative_localization.per_trial import trial
+    from circumnav_jax.studies.relative_localization.setup import METHODS, method_filter_params
+
+    params = default_params()
+    key = jax.random.PRNGKey(21)
+    n = 2
+    res = run_trials(lambda k, p: trial(k, p, SC), key, n, params, chunk_size=n, progress=False)
+    fparams = method_filter_params(params)
+    every = SC.record_every
+
+    @jax.jit
+    def alone(inputs):  # each method by itself on given measurements: its estimates on the coarse grid
+        return {m: run_filter(make_filter(m, SC.dt), fparams[m], inputs, lambda s, i, e: s.x[:2])[1][every - 1::every]
+                for m in METHODS}
+
+    trs = [_simulate(jax.random.fold_in(key, t), params) for t in range(n)]
+    own = [jax.device_get(alone(tr.inputs)) for tr in trs]
+    for t, tr in enumerate(trs):
+        d_err = np.sqrt(np.mean((np.asarray(tr.inputs.d)[1:] - np.asarray(tr.d_true)[1:]) ** 2))
+        np.testing.assert_allclose(res["uwb"]["d_err"][t], d_err, rtol=1e-12, err_msg=f"trial {t}")
+        np.testing.assert_allclose(res["truth"]["p_t"][t], np.asarray(tr.p_ij)[every - 1::every], rtol=1e-12,
+                                   atol=1e-12)
+        for m in METHODS:
+            np.testing.assert_allclose(res[m]["p_hat_t"][t], own[t][m], rtol=1e-12, atol=1e-12,
+                                       err_msg=f"{m}, trial {t}")
+    for m in METHODS:  # the control
+        gap = np.max(np.abs(own[1][m] - res[m]["p_hat_t"][0]))
+        assert gap > 1e-2, (m, gap)
 
 
 def test_bad_trial_count():
+    """n_trials = 0 is refused with an error naming it."""
     with pytest.raises(ValueError, match="n_trials"):
         run_trials(_trial, jax.random.PRNGKey(0), 0, default_params())
 

@@ -57,16 +57,31 @@ def test_surrogate_tracks_exact_loss(tuner):
 
 
 def test_optimiser_reaches_grid_best(tuner):
-    """On fixed trials, Adam over (kp, kv) reaches the best loss of a dense 9 x 9 grid (z
-    offsets -1.5..1.5, i.e. 0.22x..4.5x the defaults) within 5 %."""
+    """On fixed trials, Adam over (kp, kv), started off the grid and far from its best
+    (z offsets (-1.5, -1.5): kp = kv = 0.33, loss 2.72 against the grid's best 1.886, measured),
+    reaches the best loss of a 9 x 9 grid (z offsets kp 0..3, kv -1.5..1.5, steps of 0.375)
+    within 0.5 %, and ends within one grid step of the grid's best point.
+
+    The grid's best lies inside the grid (asserted), so it is within a cell of a minimum; the
+    neighbouring grid points are 0.5-1.6 % above it, so 0.5 % asks Adam to do at least as well
+    as the grid's resolution. Measured: 100 steps at learning rate 0.2 end at 1.8828 (0.2 %
+    below the grid's best, z offsets (1.60, 0.95) against the grid's (1.5, 0.75))."""
     key = jax.random.PRNGKey(5)
-    zs = np.linspace(-1.5, 1.5, 9)
-    g = tu.grid_search(tuner, key, TRIALS, {"kp": zs, "kv": zs})
-    z, losses = tu.minimise(tuner, key, 60, free=("kp", "kv"), learning_rate=0.1)
-    assert min(losses) <= 1.05 * g["best"], (min(losses), g["best"], tuner.values(z))
-    assert losses[-1] < losses[0]
+    zkp, zkv = np.linspace(0.0, 3.0, 9), np.linspace(-1.5, 1.5, 9)
+    g = tu.grid_search(tuner, key, TRIALS, {"kp": zkp, "kv": zkv})
+    i, j = np.unravel_index(np.argmin(g["grid"]), g["grid"].shape)
+    assert 0 < i < len(zkp) - 1 and 0 < j < len(zkv) - 1, (i, j, g["grid"])  # a minimum inside the grid
+    ikp, ikv = tuner.names.index("kp"), tuner.names.index("kv")
+    start = tuner.z0()
+    start[ikp] -= 1.5
+    start[ikv] -= 1.5
+    z, losses = tu.minimise(tuner, key, 100, free=("kp", "kv"), learning_rate=0.2, z=start)
+    assert losses[0] > 1.3 * g["best"], (losses[0], g["best"])  # the start is far from the optimum
+    assert losses[-1] <= 1.005 * g["best"], (losses[-1], g["best"], tuner.values(z))
+    step = zkp[1] - zkp[0]
+    assert abs(z[ikp] - g["best_z"][ikp]) <= step and abs(z[ikv] - g["best_z"][ikv]) <= step, (z, g["best_z"])
     # only the free parameters moved
-    moved = [n for n, a, b in zip(tuner.names, z, tuner.z0()) if a != b]
+    moved = [n for n, a, b in zip(tuner.names, z, start) if a != b]
     assert set(moved) <= {"kp", "kv"}
 
 
@@ -95,17 +110,38 @@ def test_interrupted_tuning_resumes_identically(tuner, tmp_path):
         tu.tune(tu.TuneConfig(**{**cfg.__dict__, "scenario": "other"}), cnt.TUNING, progress=False, tuner=tuner)
 
 
-def test_paired_improvement_ci():
+def test_paired_improvement_hand_worked():
+    """A hand-worked example of the delta-method ratio CI: J_default = (1, 2, 3, 4), J_tuned =
+    (1, 1, 2, 2): d = (0, 1, 1, 2), R = mean d / mean J_default = 1 / 2.5 = 0.4;
+    d - R J_default = (-0.4, 0.2, -0.2, 0.4), sd (ddof 1) = sqrt(0.4 / 3) = 0.365148,
+    se = 0.365148 / (sqrt(4) 2.5) = 0.0730297, half-width 1.959964 se = 0.143136."""
+    r = tu.paired_improvement([1.0, 2.0, 3.0, 4.0], [1.0, 1.0, 2.0, 2.0])
+    assert r["improvement"] == pytest.approx(0.4, rel=1e-12)
+    assert r["ci"] == pytest.approx([0.4 - 0.143136, 0.4 + 0.143136], abs=1e-6)
+    assert r["trials"] == 4 and r["default"] == 2.5 and r["tuned"] == 1.5
+
+
+def test_paired_improvement_ci_covers_the_true_improvement():
+    """Coverage of the 95 % CI, by simulation: 2000 paired samples of 100 trials with skewed
+    positive costs (J_default lognormal(0, 0.5), J_tuned = J_default x lognormal with mean 0.8,
+    so the true improvement is exactly 0.2). Measured coverage 0.948; asserted in
+    [0.93, 0.97]: the Monte-Carlo SE of a coverage of 0.95 over 2000 samples is 0.005 (4 SE
+    either side, with room for the delta method's ~0.5 % under-coverage at n = 100). A CI at
+    the 90 % quantile (coverage ~0.90), one built from sd(d) instead of sd(d - R J_default)
+    (~0.98 here) or one missing the sqrt(n) (~1.0) falls outside. Fixed seed: deterministic."""
     rng = np.random.default_rng(0)
-    a = 1.0 + 0.1 * rng.standard_normal(400)
-    b = 0.8 * a + 0.01 * rng.standard_normal(400)
-    r = tu.paired_improvement(a, b)
-    assert r["ci"][0] < 0.2 < r["ci"][1] and r["ci"][1] - r["ci"][0] < 0.01
-    r0 = tu.paired_improvement(a, a + 0.01 * rng.standard_normal(400))
-    assert r0["ci"][0] < 0 < r0["ci"][1]
+    m, n, true = 2000, 100, 0.2
+    a = rng.lognormal(0.0, 0.5, (m, n))
+    b = a * rng.lognormal(np.log(1 - true) - 0.02, 0.2, (m, n))  # E[lognormal(mu, 0.2)] = exp(mu + 0.02) = 0.8
+    cis = np.array([tu.paired_improvement(a[i], b[i])["ci"] for i in range(m)])
+    coverage = np.mean((cis[:, 0] < true) & (true < cis[:, 1]))
+    assert 0.93 <= coverage <= 0.97, coverage
 
 
 def test_bad_configuration_is_named():
+    """Unknown or duplicated parameter names, a horizon below one step, an unknown tuning
+    scenario, target filter or optimizer are refused with errors that name them; aliases
+    resolve to the canonical names."""
     with pytest.raises(ValueError, match="unknown tunable parameter 'kq'"):
         tf.canonical_names("kp,kq")
     with pytest.raises(ValueError, match="given twice"):
@@ -123,6 +159,8 @@ def test_bad_configuration_is_named():
 
 
 def test_tuned_file_applies_and_is_checked(tmp_path):
+    """A tuned-parameter file sets exactly its values (gains, filter values, scalings as
+    factors) and leaves the rest; malformed files and out-of-range values are refused."""
     from circumnav_jax.sim.scenario import default_params
     from circumnav_jax.studies import circumnavigation as cn
 
@@ -152,12 +190,15 @@ def test_tuned_file_applies_and_is_checked(tmp_path):
 
 def test_grad_cost_measures_both_interleaved(enable_x64):
     """circumnav bench --tuning-horizon: the tuner's gradient step and forward evaluation,
-    timed alternately; the ratio is the one of the medians (structure only: no timing is
-    asserted)."""
+    timed alternately (no timing is asserted). Asserts the horizon gives 1.0 s / 0.1 s = 10
+    steps, one time of each kind per repeat, and that the reported medians and ratio are the
+    middle values of the 3 recorded times (worked by sorting, not by the code's np.median)."""
     r = tu.grad_cost(cnt.TUNING, horizon_s=1.0, trials=2, repeats=3, names=("kp", "kv"))
     assert r["steps"] == 10 and r["trials"] == 2 and r["names"] == ["kp", "kv"]
-    assert len(r["grad_step_seconds"]) == len(r["forward_seconds"]) == 3
-    assert r["grad_cost_ratio"] == r["grad_step_seconds_median"] / r["forward_seconds_median"]
-    assert all(t > 0 for t in r["grad_step_seconds"] + r["forward_seconds"])
+    g, f = r["grad_step_seconds"], r["forward_seconds"]
+    assert len(g) == len(f) == 3
+    assert all(t > 0 for t in g + f) and r["compile_seconds"] > 0
+    assert r["grad_step_seconds_median"] == sorted(g)[1] and r["forward_seconds_median"] == sorted(f)[1]
+    assert r["grad_cost_ratio"] == pytest.approx(sorted(g)[1] / sorted(f)[1], rel=1e-12)
     with pytest.raises(ValueError, match="repeats"):
         tu.grad_cost(cnt.TUNING, horizon_s=1.0, trials=2, repeats=0)

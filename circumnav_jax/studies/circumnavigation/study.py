@@ -35,7 +35,7 @@ def _summary(res: dict, has_failure: bool) -> dict:
     success = (reform <= STEADY_S) & (res["min_sep"] > 0.5) & (res["radius_rms"] < 0.35) & (np.sqrt(res["target_mse"]) < 0.5) & res["finite"]
     n = len(reform)
     p = success.mean()
-    se = np.sqrt(max(p * (1 - p), 1e-12) / n)
+    p_ci = metrics.proportion_ci(int(success.sum()), n)  # exact: the Wald interval collapses at n of n
     return {
         "trials": int(n),
         "radius_rms": float(radius[0]), "radius_rms_ci": [float(radius[1]), float(radius[2])],
@@ -50,7 +50,7 @@ def _summary(res: dict, has_failure: bool) -> dict:
         "min_separation_median": float(np.median(res["min_sep"])),
         "control_effort": float(np.mean(res["effort"])),
         "u1_max": float(np.max(res["u1_max"])),
-        "success_rate": float(p), "success_rate_ci": [float(max(0.0, p - 1.96 * se)), float(min(1.0, p + 1.96 * se))],
+        "success_rate": float(p), "success_rate_ci": list(p_ci),
     }
 
 
