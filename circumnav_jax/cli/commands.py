@@ -114,12 +114,14 @@ def _print_human(name, s, out):
             print(f"{m:22s} {s['rmse'][m]:8.3f} {s['rmse_steady'][m]:8.3f} {s['radial_bias_steady'][m]:+8.3f} {s['anees'][m]:8.2f}")
     if "rmse_occluded" in s:
         for label, v in (("still target", s), ("walking target", s["walking"])):
-            print(f"{label}: {'method':26s} {'visible':>8s} {'occluded':>9s} {'ANEES':>9s}")
+            print(f"{label}: {'method':26s} {'visible':>8s} {'occluded':>9s} {'ANEES [95 % CI over trials]':>30s}")
             for m in v["rmse_visible"]:
-                print(f"{'':16s}{m:26s} {v['rmse_visible'][m]:8.3f} {v['rmse_occluded'][m]:9.3f} {v['anees'][m]:9.3g}")
+                lo, hi = v["anees_ci"][m]
+                print(f"{'':16s}{m:26s} {v['rmse_visible'][m]:8.3f} {v['rmse_occluded'][m]:9.3f} "
+                      f"{v['anees'][m]:9.3g} [{lo:.3g}, {hi:.3g}] {v['anees_verdict'][m]}")
         d = s["visible_diff_event_minus_always"]
         print(f"event - always-fuse DKF, visible: {d['mean']:+.4f} m [{d['ci'][0]:+.4f}, {d['ci'][1]:+.4f}]; "
-              f"indirect share {100 * s['indirect_share']:.1f} %; ANEES bounds [{s['anees_bounds'][0]:.2f}, {s['anees_bounds'][1]:.2f}]")
+              f"indirect share {100 * s['indirect_share']:.1f} % (ANEES: 2 if consistent, 2 dof)")
     if "radius_rms" in s:
         print(f"failure run: radius RMS {s['radius_rms']:.3f} m, spacing error {s['spacing_err_deg']:.1f} deg, "
               f"re-formed in {s['reform_seconds']:.1f} s (median), target RMSE {s['target_rmse']:.3f} m, "
@@ -350,6 +352,12 @@ def cmd_replay(args) -> int:
 
     r = replay(args.log, args.artifacts)
     out = {k: v for k, v in r.items() if k != "header"}
+    if r["status"] == "no_calls":  # nothing replayed: not "identical", and no variant to compare
+        if args.json:
+            _print_json(out)
+        else:
+            print(f"{args.log}: NOTHING REPLAYED: {r['reason']}")
+        return 1
     if args.variant:
         out["variant"] = compare_variant(args.log, args.variant, args.artifacts)
     if args.json:

@@ -104,47 +104,61 @@ def inv2(S):
 
 
 
-def _inv3_sym_cofactors(S):
-    """Inverse of a symmetric 3x3 by cofactors (entries above the diagonal are used)."""
-    a, b, c = S[0][0], S[0][1], S[0][2]
-    e, f, i = S[1][1], S[1][2], S[2][2]
-    c00 = e * i - f * f
-    c01 = c * f - b * i
-    c02 = b * f - c * e
-    c11 = a * i - c * c
-    c12 = b * c - a * f
-    c22 = a * e - b * b
-    idet = 1.0 / (a * c00 + b * c01 + c * c02)
-    return [[c00 * idet, c01 * idet, c02 * idet],
-            [c01 * idet, c11 * idet, c12 * idet],
-            [c02 * idet, c12 * idet, c22 * idet]]
+def _inv_sym_ldl(S):
+    """Inverse of a symmetric positive definite n x n (entries above the diagonal are used) by
+    S = L D L' (unit lower L, no pivoting): Y = L^-T D^-1 L^-1, computed on the upper triangle,
+    so the result is exactly symmetric. As accurate as ``numpy.linalg.inv`` (relative error a
+    fraction of cond(S) eps, tested to cond 1e12), where cofactor and 2x2-block closed forms
+    lose up to a factor cond^(1/2) more (5e-5 relative at cond 1e8).
 
+    No checks, as ``numpy.linalg.inv``: a singular matrix gives inf/NaN where a pivot is exactly
+    0 and huge finite values where rounding leaves a tiny one; a non-finite entry (inf, NaN)
+    anywhere in the upper triangle makes every entry NaN; a symmetric matrix that is not
+    positive definite is inverted as long as its leading principal minors are not 0, without
+    the accuracy guarantee."""
+    n = len(S)
 
-def _inv4_sym_blocks(M):
-    """Inverse of a symmetric 4x4 (invertible leading 2x2 block, e.g. SPD) by 2x2 blocks and
-    the Schur complement S = D - B' A^-1 B; only the upper triangle is computed and the
-    result is exactly symmetric: [[A^-1 + X S^-1 X', -X S^-1], [., S^-1]] with X = A^-1 B."""
-    A = [[M[0][0], M[0][1]], [M[0][1], M[1][1]]]
-    B = [[M[0][2], M[0][3]], [M[1][2], M[1][3]]]
-    D = [[M[2][2], M[2][3]], [M[2][3], M[3][3]]]
-    a, b, d = A[0][0], A[0][1], A[1][1]
-    ia = 1.0 / (a * d - b * b)
-    Ai = [[d * ia, -b * ia], [-b * ia, a * ia]]
-    X = mm(Ai, B)
-    BtX = mm(T(B), X)
-    s00, s01, s11 = D[0][0] - BtX[0][0], D[0][1] - BtX[0][1], D[1][1] - BtX[1][1]
-    isd = 1.0 / (s00 * s11 - s01 * s01)
-    Si = [[s11 * isd, -s01 * isd], [-s01 * isd, s00 * isd]]
-    TR = [[-(X[i][0] * Si[0][j] + X[i][1] * Si[1][j]) for j in range(2)] for i in range(2)]
-    tl = {(i, j): Ai[i][j] - (TR[i][0] * X[j][0] + TR[i][1] * X[j][1]) for i in range(2) for j in range(i, 2)}
-    out = [[None] * 4 for _ in range(4)]
-    out[0][0], out[0][1], out[1][1] = tl[0, 0], tl[0, 1], tl[1, 1]
-    out[1][0] = out[0][1]
-    for i in range(2):
-        for j in range(2):
-            out[i][2 + j] = out[2 + j][i] = TR[i][j]
-    out[2][2], out[2][3], out[3][3] = Si[0][0], Si[0][1], Si[1][1]
-    out[3][2] = out[2][3]
+    def a(i, j):
+        return S[min(i, j)][max(i, j)]
+
+    L = [[None] * n for _ in range(n)]
+    W = [[None] * n for _ in range(n)]  # W[i][j] = L[i][j] d[j]
+    idv = [None] * n  # 1 / d
+    # one NaN for any inf or NaN entry, 0 otherwise (its sum is then inf or NaN), added to the
+    # last pivot, which every entry of the inverse reads
+    tot = a(0, 0)
+    for i in range(n):
+        for j in range(i, n):
+            if (i, j) != (0, 0):
+                tot = tot + a(i, j)
+    for j in range(n):
+        d = a(j, j)
+        for k in range(j):
+            d = d - L[j][k] * W[j][k]
+        if j == n - 1:
+            d = d + 0.0 * tot
+        idv[j] = 1.0 / d
+        for i in range(j + 1, n):
+            w = a(j, i)
+            for k in range(j):
+                w = w - W[i][k] * L[j][k]
+            W[i][j] = w
+            L[i][j] = w * idv[j]
+    M = [[None] * n for _ in range(n)]  # L^-1 below the (unit) diagonal
+    for j in range(n):
+        for i in range(j + 1, n):
+            m = -L[i][j]
+            for k in range(j + 1, i):
+                m = m - L[i][k] * M[k][j]
+            M[i][j] = m
+    N = [[M[k][i] * idv[k] if i < k else None for i in range(n)] for k in range(n)]  # D^-1 L^-1
+    out = [[None] * n for _ in range(n)]
+    for i in range(n):  # Y[i][j] = sum_{k >= j} M[k][i] idv[k] M[k][j], i <= j, M[k][k] = 1
+        for j in range(i, n):
+            y = idv[j] if i == j else N[j][i]
+            for k in range(j + 1, n):
+                y = y + N[k][i] * M[k][j]
+            out[i][j] = out[j][i] = y
     return out
 
 
@@ -182,8 +196,8 @@ def _symmetric_inverse(n: int, inverse):
     return inv
 
 
-inv3_sym = _symmetric_inverse(3, _inv3_sym_cofactors)
-inv4_sym = _symmetric_inverse(4, _inv4_sym_blocks)
+inv3_sym = _symmetric_inverse(3, _inv_sym_ldl)
+inv4_sym = _symmetric_inverse(4, _inv_sym_ldl)
 
 
 def upper(A):
@@ -236,17 +250,51 @@ def inv2_array(M):
     return jnp.stack([row0, row1], axis=-2) / det[..., None, None]
 
 
+def _inv_lu(A):
+    """Inverse of a general n x n with non-zero leading principal minors (e.g. SPD) by A = L U
+    (Doolittle, no pivoting): Y = U^-1 L^-1. For SPD matrices as accurate as
+    ``numpy.linalg.inv`` (a fraction of cond eps; no pivoting is needed there); an inf or NaN
+    entry makes every entry NaN (as :func:`_inv_sym_ldl`)."""
+    n = len(A)
+    L = [[None] * n for _ in range(n)]
+    U = [[None] * n for _ in range(n)]
+    iu = [None] * n
+    tot = sum((A[i][j] for i in range(n) for j in range(n) if (i, j) != (0, 0)), A[0][0])
+    for j in range(n):
+        for i in range(j + 1):
+            u = A[i][j]
+            for k in range(i):
+                u = u - L[i][k] * U[k][j]
+            U[i][j] = u
+        if j == n - 1:
+            U[j][j] = U[j][j] + 0.0 * tot  # NaN for any non-finite entry (read by every entry of Y)
+        iu[j] = 1.0 / U[j][j]
+        for i in range(j + 1, n):
+            v = A[i][j]
+            for k in range(j):
+                v = v - L[i][k] * U[k][j]
+            L[i][j] = v * iu[j]
+    Li = [[None] * n for _ in range(n)]  # L^-1 below the (unit) diagonal
+    for j in range(n):
+        for i in range(j + 1, n):
+            m = -L[i][j]
+            for k in range(j + 1, i):
+                m = m - L[i][k] * Li[k][j]
+            Li[i][j] = m
+    Ui = [[None] * n for _ in range(n)]  # U^-1 on and above the diagonal
+    for j in range(n):
+        Ui[j][j] = iu[j]
+        for i in range(j - 1, -1, -1):
+            m = U[i][i + 1] * Ui[i + 1][j]
+            for k in range(i + 2, j + 1):
+                m = m + U[i][k] * Ui[k][j]
+            Ui[i][j] = -iu[i] * m
+    # Y[i][j] = sum_{k >= max(i, j)} Ui[i][k] Li[k][j], Li[k][k] = 1
+    return [[sum((Ui[i][k] * Li[k][j] for k in range(max(i, j) + 1, n)), Ui[i][j] if i <= j else Ui[i][i] * Li[i][j])
+             for j in range(n)] for i in range(n)]
+
+
 def inv4_array(M):
-    """Inverse of (..., 4, 4) matrices with invertible leading 2x2 block (e.g. SPD), by
-    2x2 blocks and the Schur complement S = D - C A^-1 B:
-    [[A^-1 + A^-1 B S^-1 C A^-1, -A^-1 B S^-1], [-S^-1 C A^-1, S^-1]]."""
-    A, B = M[..., :2, :2], M[..., :2, 2:]
-    C, D = M[..., 2:, :2], M[..., 2:, 2:]
-    Ai = inv2_array(A)
-    AiB = Ai @ B
-    CAi = C @ Ai
-    Si = inv2_array(D - C @ AiB)
-    TR = -AiB @ Si
-    TL = Ai - TR @ CAi
-    BL = -Si @ CAi
-    return jnp.concatenate([jnp.concatenate([TL, TR], axis=-1), jnp.concatenate([BL, Si], axis=-1)], axis=-2)
+    """Inverse of (..., 4, 4) matrices with non-zero leading principal minors (e.g. SPD) by
+    LU without pivoting (:func:`_inv_lu`), as accurate as ``numpy.linalg.inv`` on SPD ones."""
+    return to_array(_inv_lu(to_lists(M)), M[..., 0, 0])

@@ -5,15 +5,20 @@ through scalar library calls: 4-9 ns an element on the benchmark machine, agains
 ns for a multiply-add that vectorises. The Monte-Carlo loop evaluates hundreds of them per
 trial-step (Box-Muller, the oscillator, the desired states), so these versions, written in
 plain arithmetic that XLA fuses and vectorises, are several times cheaper. Accuracy: a few
-ulp against libm (tested), in float64 and float32; differentiable (the reduction's integer
-part has zero derivative, the polynomials differentiate exactly).
+ulp against libm (tested), in float64 and float32; differentiable (sin/cos: the reduction's
+integer part has zero derivative, the polynomials differentiate exactly; log: 1/x, written
+out). Outside their domain they return what IEEE functions do (NaN, +-inf), never a finite
+wrong value (tests/numerics/test_vecmath.py).
 
 * :func:`sincos` -- (sin x, cos x): Cody-Waite reduction by pi/2 in three parts (exact
   products for |x| < 2^20, beyond which the error grows like |x| eps), then Taylor
-  polynomials on |r| <= pi/4.
-* :func:`sincos_2pi` -- (sin 2 pi u, cos 2 pi u) with the exact reduction u - round(4u)/4.
-* :func:`log` -- natural log of positive normal numbers from the exponent bits and the
-  atanh series of the mantissa.
+  polynomials on |r| <= pi/4; NaN for inf, NaN and |x| > 1/eps (2^52; float32 2^23), where
+  the error bound reaches 1/4 (float32: 1).
+* :func:`sincos_2pi` -- (sin 2 pi u, cos 2 pi u) with the exact reduction by whole and
+  quarter turns; NaN for inf and NaN.
+* :func:`log` -- natural log from the exponent bits and the atanh series of the mantissa,
+  subnormals included (read from their bits, so also where the CPU flushes them to zero);
+  -inf at +-0, +inf at +inf, NaN below 0 and at NaN.
 """
 
 from __future__ import annotations
@@ -55,35 +60,70 @@ def _sincos_reduced(r, dtype):
     return r * _horner(_SIN, y, dtype), _horner(_COS, y, dtype)
 
 
+def _mod4(k):
+    """k mod 4 in {0, 1, 2, 3} for an integer-valued float k (exact: k / 4 and its floor are;
+    an int32 conversion of k would overflow for |k| >= 2^31)."""
+    return k - 4.0 * jnp.floor(0.25 * k)
+
+
 def sincos(x):
-    """(sin x, cos x) elementwise (float64 or float32)."""
+    """(sin x, cos x) elementwise (float64 or float32); NaN for inf, NaN and |x| > 2^52
+    (float64) resp. 2^23 (float32), where the reduction has no correct bit left."""
     x = jnp.asarray(x)
     dtype = x.dtype
     k = jnp.round(x * dtype.type(2.0 / np.pi))
     r = ((x - k * dtype.type(_P1)) - k * dtype.type(_P2)) - k * dtype.type(_P3)
+    r = jnp.where(jnp.abs(x) <= dtype.type(1.0 / np.finfo(dtype).eps), r, dtype.type(np.nan))
     s, c = _sincos_reduced(r, dtype)
-    return _quadrant(s, c, k.astype(jnp.int32) & 3)
+    return _quadrant(s, c, _mod4(k))
 
 
 def sincos_2pi(u):
-    """(sin 2 pi u, cos 2 pi u) for u in [0, 1] (u - q/4, q = round(4u), is exact)."""
+    """(sin 2 pi u, cos 2 pi u) for u in [0, 1], and as accurate for any finite u: the reduction
+    r = (u - round(u)) - q/4, q = round(4 (u - round(u))), is exact (and for u in [0, 1] the same
+    as u - round(4u)/4); NaN for inf and NaN."""
     u = jnp.asarray(u)
     dtype = u.dtype
-    q = jnp.round(4.0 * u)
-    s, c = _sincos_reduced(dtype.type(2.0 * np.pi) * (u - 0.25 * q), dtype)
+    f = u - jnp.round(u)  # exact, in [-1/2, 1/2]; whole turns dropped (no overflow of 4u)
+    q = jnp.round(4.0 * f)
+    s, c = _sincos_reduced(dtype.type(2.0 * np.pi) * (f - 0.25 * q), dtype)
     return _quadrant(s, c, q.astype(jnp.int32) & 3)
 
 
+@jax.custom_jvp
 def log(x):
-    """Natural log of positive normal floats: x = m 2^e, m in [sqrt(1/2), sqrt(2))."""
+    """Natural log, elementwise (float64 or float32), with IEEE log's special values: -inf at
+    +-0, NaN below 0 and at NaN, +inf at +inf; subnormals are exact inputs (from their bits,
+    also where the CPU flushes them to zero, as XLA's own log does). Derivative 1/x (as
+    jax.numpy.log's), written out."""
     x = jnp.asarray(x)
+    if not jnp.issubdtype(x.dtype, jnp.floating):
+        x = x.astype(jnp.result_type(float))
     dtype = x.dtype
-    it, mbits, bias = (jnp.int64, 52, 1023) if dtype == jnp.float64 else (jnp.int32, 23, 127)
-    bits = jax.lax.bitcast_convert_type(x, it)
-    e = (bits >> mbits) - bias
-    m = jax.lax.bitcast_convert_type((bits & ((1 << mbits) - 1)) | (bias << mbits), dtype)  # [1, 2)
+    if dtype not in (jnp.float32, jnp.float64):
+        raise TypeError(f"vecmath.log: float32 or float64, not {dtype}")
+    it, mbits, ebits, bias = (jnp.int64, 52, 11, 1023) if dtype == jnp.float64 else (jnp.int32, 23, 8, 127)
+    raw = jax.lax.bitcast_convert_type(x, it)
+    mask = (1 << mbits) - 1
+    inf_bits = ((1 << ebits) - 1) << mbits
+    mag = raw & ((1 << (mbits + ebits)) - 1)  # the bits of |x|
+    # a subnormal (exponent field 0) is mant 2^(1 - bias - mbits): use the bits of float(mant),
+    # a normal number (integer arithmetic: no flush to zero)
+    sub = mag < (1 << mbits)
+    bits = jnp.where(sub, jax.lax.bitcast_convert_type((mag & mask).astype(dtype), it), mag)
+    e = (bits >> mbits) - jnp.where(sub, 2 * bias - 1 + mbits, bias)
+    m = jax.lax.bitcast_convert_type((bits & mask) | (bias << mbits), dtype)  # [1, 2)
     big = m > np.sqrt(2.0)
     m = jnp.where(big, 0.5 * m, m)
     e = jnp.where(big, e + 1, e).astype(dtype)
     s = (m - 1.0) / (m + 1.0)
-    return s * _horner(_ATANH, s * s, dtype) + e * dtype.type(np.log(2.0))
+    out = s * _horner(_ATANH, s * s, dtype) + e * dtype.type(np.log(2.0))
+    # special values: +-0 -> -inf; +inf -> +inf; anything else with the sign bit set, or NaN -> NaN
+    special = jnp.where(mag == 0, dtype.type(-np.inf), jnp.where(raw == inf_bits, dtype.type(np.inf), dtype.type(np.nan)))
+    return jnp.where((raw > 0) & (raw < inf_bits), out, special)
+
+
+@log.defjvp
+def _log_jvp(primals, tangents):
+    (x,), (t,) = primals, tangents
+    return log(x), t / x

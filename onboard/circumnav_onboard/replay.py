@@ -5,7 +5,10 @@ vectors (records ``init``, ``predict``, ``update`` of :mod:`.flightlog`; the exa
 :func:`replay` loads the artifacts the log names (its header holds their directory and the
 manifest's sha256: a different manifest is refused unless one is given explicitly), calls
 each function on each recorded input and compares the outputs bit for bit (NaN payloads
-and signed zeros included).
+and signed zeros included). Its ``status``: ``"identical"`` (every call reproduced),
+``"mismatch"`` or ``"no_calls"``: a log with no function record (header only, or only
+events) has nothing to compare and is *not* reported identical (``identical`` is False, a
+``reason`` says what the log holds; its artifacts are then not loaded).
 
 :func:`compare_variant` runs *other* artifacts (e.g. exported with
 ``--rel-filter classical_kf``; same swarm size and layout) on the same recorded sensor
@@ -51,11 +54,32 @@ def _load(log, artifacts_dir, check_manifest=True):
     return art
 
 
+def _no_calls_reason(log) -> str:
+    kinds: dict = {}
+    for rec in log.records:
+        kinds[rec.kind] = kinds.get(rec.kind, 0) + 1
+    held = ", ".join(f"{n} {k} record" + "s" * (n != 1) for k, n in sorted(kinds.items())) or "header only"
+    damage = [f"{n} {what}" for n, what in ((log.corrupt_records, "corrupt records"),
+                                             (log.skipped_bytes, "skipped bytes")) if n]
+    if log.truncated:
+        damage.append("a torn last record")
+    return (f"no {'/'.join(FUNCS)} record to replay ({held}"
+            + (f"; {', '.join(damage)}" if damage else "") + ")")
+
+
 def replay(log_path: str, artifacts_dir: str | None = None) -> dict:
-    """Re-run every logged call; ``{"records": .., "calls": {fn: n}, "mismatches": .., "identical": bool, ...}``."""
+    """Re-run every logged call; ``{"records": .., "calls": {fn: n}, "mismatches": .., "identical": bool,
+    "status": "identical" | "mismatch" | "no_calls", ...}`` (``"reason"`` with ``"no_calls"``)."""
     log = read_flight_log(log_path)
-    art = _load(log, artifacts_dir)
     calls = {f: 0 for f in FUNCS}
+    common = {"log_skipped_bytes": log.skipped_bytes, "log_corrupt_records": log.corrupt_records,
+              "log_truncated": log.truncated, "header": log.header}
+    if not any(rec.kind in FUNCS for rec in log.records):
+        return {"log": log_path, "artifacts": artifacts_dir or log.header.get("artifacts"),
+                "records": len(log.records), "calls": calls, "mismatches": 0, "first_mismatches": [],
+                "identical": False, "status": "no_calls", "reason": _no_calls_reason(log), "max_abs_diff": 0.0,
+                **common}
+    art = _load(log, artifacts_dir)
     mismatches = []
     max_abs = 0.0
     for idx, rec in enumerate(log.records):
@@ -73,8 +97,7 @@ def replay(log_path: str, artifacts_dir: str | None = None) -> dict:
                 mismatches.append({"record": idx, "kind": rec.kind, "k": rec.meta.get("k"), "dtype": t})
     return {"log": log_path, "artifacts": art.directory, "records": len(log.records), "calls": calls,
             "mismatches": len(mismatches), "first_mismatches": mismatches[:10], "identical": not mismatches,
-            "max_abs_diff": max_abs, "log_skipped_bytes": log.skipped_bytes, "log_corrupt_records": log.corrupt_records,
-            "log_truncated": log.truncated, "header": log.header}
+            "status": "mismatch" if mismatches else "identical", "max_abs_diff": max_abs, **common}
 
 
 def compare_variant(log_path: str, variant_dir: str, artifacts_dir: str | None = None) -> dict:

@@ -90,8 +90,11 @@ def record_sequence(step, n_steps=40, seed=3):
 
 
 def test_exported_functions_match_library_functions(exported):
-    """1e-12 in float64 (DESIGN: the onboard runtime flies exactly what was analysed); in
-    practice the exported program is the same XLA computation, so the outputs agree bit for bit."""
+    """1e-12 in float64 (DESIGN: the onboard runtime flies exactly what was analysed). Not bit
+    for bit: the exported program is the library function *with the packing* around it, which
+    XLA compiles (fuses, contracts) differently from the unpacked function; measured (jax 0.10.2, CPU),
+    64 of the 11403 output leaves of this sequence differ (update's commands and the states they
+    feed), by at most 2.7e-15 relative. What is bit for bit: the export itself (next test)."""
     art = load_artifacts(exported, expected_agents=N)
     assert art.warm and set(art.warmup_latency_ms) == {"init", "predict", "update", "detect"}
     lib = agent_step.agent_functions(N, default_params(), default_closed_loop_params(N), uwb_samples=40)
@@ -116,6 +119,53 @@ def test_exported_functions_match_library_functions(exported):
             us.append(out["u.x"])
     assert worst <= 1e-12
     assert np.all(np.isfinite(us)) and np.std(us) > 0  # the controller did something
+
+
+def _packed_library_functions(lib):
+    """The library's functions wrapped in the packing, as agent.export wraps them before export."""
+    from circumnav_jax.agent.packing import pack, packing, unpack
+
+    lay = lib.layout
+    st = [("state." + n, s, t) for n, s, t in lay.state]
+    sigs = {"init": (lib.init, lay.init_in, st), "predict": (lib.predict, lay.predict_in, lay.predict_out),
+            "update": (lib.update, lay.update_in, lay.update_out)}
+    out = {}
+    for name, (fn, ins, outs) in sigs.items():
+        pin, pout = packing(ins), packing(outs)
+        out[name] = (jax.jit(lambda f, i, b, fn=fn, pin=pin, pout=pout: pack(fn(unpack((f, i, b), pin)), pout)), pin)
+    return out
+
+
+def test_export_round_trip_is_bit_for_bit(exported, tmp_path):
+    """The serialised, deserialised and ahead-of-time compiled function (load_artifacts) gives
+    the same bits as the packed library function jitted here, on every call of the recorded
+    sequence (float64, int32 and bool vectors; the exported functions are float64 only: export
+    refuses to run without x64); and a flight log of those calls replays identical through
+    freshly loaded artifacts (replay's own bit-for-bit comparison)."""
+    from circumnav_onboard.flightlog import FlightLogWriter
+    from circumnav_onboard.replay import replay
+
+    art = load_artifacts(exported, expected_agents=N, warm_up=0)
+    lib = agent_step.agent_functions(N, default_params(), default_closed_loop_params(N), uwb_samples=40)
+    ref = _packed_library_functions(lib)
+    calls = record_sequence({n: getattr(art, n) for n in ("init", "predict", "update")}, n_steps=15)
+    log = str(tmp_path / "flight.cnlog")
+    with FlightLogWriter(log, {"artifacts": exported, "manifest_sha256": art.manifest_sha256}) as w:
+        for k, (name, d, _) in enumerate(calls):
+            f = art.functions[name]
+            jitted, pin = ref[name]
+            assert f.inputs == pin  # the same packing as the export's
+            f.set_inputs(d)
+            got = [np.asarray(v) for v in f._compiled(*f.in_bufs)]
+            want = [np.asarray(v) for v in jitted(*f.in_bufs)]
+            for a, b in zip(got, want):
+                assert a.dtype == b.dtype
+                np.testing.assert_array_equal(a, b)
+                assert a.tobytes() == b.tobytes(), (name, k)  # signed zeros and NaN payloads too
+            w.write(name, {**{f"in.{t}": v for t, v in zip(("f64", "i32", "bool"), f.in_bufs)},
+                           **{f"out.{t}": v for t, v in zip(("f64", "i32", "bool"), got)}}, {"k": k})
+    r = replay(log)
+    assert r["status"] == "identical" and r["identical"] and sum(r["calls"].values()) == len(calls)
 
 
 def test_manifest_contents(exported):

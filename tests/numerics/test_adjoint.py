@@ -62,8 +62,8 @@ def test_tuning_gradient_unchanged_by_the_saved_residuals(monkeypatch):
     np.testing.assert_allclose(g_saved, g_recomputed, rtol=1e-12, atol=1e-15)
 
 
-@pytest.mark.parametrize("n, inv, closed_form", [(3, sm.inv3_sym, sm._inv3_sym_cofactors),
-                                                 (4, sm.inv4_sym, sm._inv4_sym_blocks)])
+@pytest.mark.parametrize("n, inv, closed_form", [(3, sm.inv3_sym, sm._inv_sym_ldl),
+                                                 (4, sm.inv4_sym, sm._inv_sym_ldl)])
 def test_symmetric_inverse_derivative_written_out(n, inv, closed_form):
     """inv3_sym / inv4_sym: the closed form's values bit for bit, and its derivative
     (dY = -Y dX Y written out) equal to autodiff through the closed form to rounding
