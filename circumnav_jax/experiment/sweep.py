@@ -22,7 +22,9 @@ studies (``circumnav_jax.studies.<study>.sweep``) and are looked up by name in
   mask per block, and attributes recording the study, grid, seed, trials, scenario, package
   version and git commit. Re-running the same sweep skips finished blocks (an interrupted run
   loses at most the block in flight) and gives identical numbers; a different sweep in the
-  same store is refused.
+  same store is refused. Crash safety: the store is created beside its path and renamed into
+  place, a block's ``done`` marker is written after its data, and the store writes each chunk
+  file atomically, so a SIGKILL at any moment leaves a store that resumes.
 
 Backends: this process, or a Dask distributed cluster (blocks become tasks, each worker
 compiles the block function once; this process is the only writer of the store).
@@ -34,6 +36,7 @@ import functools
 import hashlib
 import json
 import os
+import shutil
 import sys
 import time
 from typing import Callable, NamedTuple
@@ -234,7 +237,13 @@ def run_sweep(spec: SweepSpec, store: str, study: SweepStudy, scenario=None, par
         enc = {m: {"chunks": (rows,) + shape[1:] + (tchunk, len(methods))} for m in metric_names}
         enc.update({m: {"chunks": (rows,) + shape[1:] + (tchunk,)} for m in trial_metrics})
         enc["done"] = {"chunks": (1, 1)}
-        ds0.to_zarr(store, mode="w", encoding=enc, consolidated=False, zarr_format=2)
+        # built beside the store and renamed into place: a kill while creating leaves no half-made
+        # store (which would be refused as "a different sweep"), only a leftover removed next time
+        tmp = os.fspath(store).rstrip("/") + ".partial"
+        if os.path.exists(tmp):
+            shutil.rmtree(tmp)
+        ds0.to_zarr(tmp, mode="w", encoding=enc, consolidated=False, zarr_format=2)
+        os.replace(tmp, store)
         done = np.zeros((n_gblocks, n_tblocks), bool)
 
     todo = [(g, t) for g in range(n_gblocks) for t in range(n_tblocks) if not done[g, t]]

@@ -244,10 +244,12 @@ def tune(cfg: TuneConfig, study: TuningStudy, out: str | None = None, progress: 
     compile_s = time.perf_counter() - t0
     if start == 0:
         validate(0, z)  # the defaults' validation loss
-    stopped_early = False
+    # a checkpoint is written before the patience test: one whose validations had run out of
+    # patience is that of a run that had stopped there (killed before writing ``out``)
+    stopped_early = start > 0 and best["bad"] >= cfg.patience
     bar = tqdm(total=cfg.steps, initial=start, desc="tune", disable=progress is False, leave=False)
     step = start
-    for step in range(start + 1, cfg.steps + 1):
+    for step in range(start + 1, (start if stopped_early else cfg.steps) + 1):
         keys = jax.random.split(jax.random.fold_in(k_train, step), cfg.trials)
         t0 = time.perf_counter()
         loss, g, _ = tuner.loss_and_grad(z, keys)
