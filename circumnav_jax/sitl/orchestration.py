@@ -261,7 +261,7 @@ def run_sitl(n_agents: int = 3, duration_s: float = 60.0, *, fail_slot: int | No
                 p.wait(timeout=20)
             except subprocess.TimeoutExpired:
                 p.kill()
-        out_text, _ = world.communicate(timeout=30)  # its summary (the rest of its stdout)
+        out_text, _ = world.communicate(timeout=300)  # its summary (the rest of its stdout); only a hang runs out
         with open(os.path.join(out_dir, "world.stdout"), "w") as fh:
             fh.write(out_text or "")
     finally:

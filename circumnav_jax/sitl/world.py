@@ -14,7 +14,9 @@ altitude plays no part in any sensor or metric.
 One tick k (200 Hz, absolute deadlines t0 + k * 0.005 s in the ``time.time()`` clock, k < 0
 before the formation run starts at t0), on the truth at t_k = t0 + k * 0.005:
 
-1. every vehicle ``service()``: its MAVLink in and due telemetry/heartbeats out;
+1. every vehicle ``service()``: its MAVLink in and due telemetry/heartbeats out; a test vehicle's
+   clock is the world's (the deadline of the tick being run, in ``time.monotonic()``), so its
+   timers, telemetry stamps and events are on the world's clock whatever the load (PX4: its own);
 2. the failure: at t0 + fail_at_s vehicle fail_slot calls ``fail()`` (stops sending and
    moving); from then on it has no ranges, no detections and is not alive in the metrics;
 3. UWB: for each link i < j with both ends alive, one raw range = horizontal distance +
@@ -33,8 +35,9 @@ before the formation run starts at t0), on the truth at t_k = t0 + k * 0.005:
    the step, gains kp/kv, jitter scaled the same way), held still at its start before t0.
 
 A tick that starts late is run at once (catch-up); a backlog of more than ``max_backlog_s``
-is skipped in one physics step (counted as ``skipped_ticks``; its sensor samples and truth
-rows are missing). ``overruns`` counts ticks that started more than one period late.
+is skipped in one physics step (counted as ``skipped_ticks``; its UWB samples and truth rows
+are missing; a detection due in it is made by the tick that skips, so that a starved world
+keeps the camera's 10 Hz). ``overruns`` counts ticks that started more than one period late.
 
 Entry points: :func:`run_world` (config dict, optional stop event) and
 ``python -m circumnav_jax.sitl.world CONFIG.json`` (ends at t0 + duration_s, or cleanly on
@@ -133,6 +136,8 @@ class World:
         self.init_pos, self.init_yaw = pos, yaw
         host = cfg["host"]
         self.vehicles = []
+        self._vnow = self._vboot = time.monotonic()  # the test vehicles' clock: the tick's deadline
+        vclock = (lambda: self._vnow) if cfg["autopilot"] == "test" else time.monotonic
         vkw = dict(cfg["vehicle"])
         if cfg["autopilot"] == "test":
             vkw.setdefault("vio_sigma", self.noise["vio_sigma"])  # the same model: a random walk, this std per 0.1 s
@@ -142,7 +147,7 @@ class World:
                     cfg["sysids"][i], (host, cfg["mav_ports"][i]),
                     position_ned=(float(pos[i, 1]), float(pos[i, 0]), -cfg["altitude_m"]),
                     yaw_ned=float(enu_to_ned_yaw(yaw[i])), seed=int(r_veh.integers(2 ** 31)),
-                    clock=time.monotonic, **vkw))
+                    clock=vclock, **vkw))
             self.sock = udp_socket(blocking=False)  # IPPROTO_UDP, unbound (a sender), non-blocking
             self.senders = [feed.FeedSender((host, p), sock=self.sock) for p in cfg["feed_ports"]]
         except BaseException:
@@ -232,7 +237,7 @@ class World:
             self.counts["ranges_sent"] += 2
             self.link_samples[li] += 1
         # stereo detections at 10 Hz
-        if k % DETECT_EVERY == 0:
+        if (k + steps - 1) // DETECT_EVERY != (k - 1) // DETECT_EVERY:  # a 20th tick in [k, k + steps)
             st = self.rng_st.standard_normal((n, 2))
             for i in range(n):
                 if not self.alive[i]:
@@ -314,6 +319,8 @@ class World:
 
         k = math.ceil((wall_ref - self.t0) / DT)
         start_k = k
+        if k > 0:  # started after t0: the target on its path where the first tick finds it
+            self.target.place(k * DT)
         flush_every = max(1, int(round(self.cfg["flush_every_s"] / DT)))
         backlog = self.cfg["max_backlog_s"]
         cpu0, mono0 = time.process_time(), time.monotonic()
@@ -337,6 +344,7 @@ class World:
             if late > DT:
                 self.counts["overruns"] += 1
             self.late.append(late)
+            self._vnow = max(self._vnow, dl)
             self.tick(k, steps)
             self.work.append(time.monotonic() - now)
             k += steps
@@ -364,7 +372,8 @@ class World:
                     work_max_ms=float(work.max()) if work.size else 0.0,
                     wall_s=float(self.wall_s), cpu_s=float(self.cpu_s),
                     cpu_fraction=float(self.cpu_s / self.wall_s) if self.wall_s > 0 else float("nan"),
-                    started_late_s=float(max(0.0, self.start_k * DT)))
+                    started_late_s=float(max(0.0, self.start_k * DT)), first_tick=int(self.start_k),
+                    vehicle_boot_s=float(self._vboot - self.mono_t0))  # test vehicles' boot, from t0
 
     def finish(self) -> dict:
         cfg = self.cfg
@@ -456,6 +465,10 @@ def main(argv=None) -> int:
         from circumnav_jax.sitl.config import default_config
 
         default_config()
+        if config.get("plot", True):  # and the figure's (seconds on a loaded machine), not after the run
+            import matplotlib
+            matplotlib.use("Agg")
+            import matplotlib.pyplot  # noqa: F401
         print("READY", flush=True)
         words = sys.stdin.readline().split()
         if len(words) != 2 or words[0] != "START":

@@ -103,7 +103,11 @@ class TargetWalker:
         self.p = self.start.copy()
         self.v = np.zeros(2)
         self.started = False
-        if tau >= 0:  # a world started after t0: on the path already
+        self.place(tau)
+
+    def place(self, tau):
+        """tau >= 0 (a world started after t0): on the path already, at its reference at tau."""
+        if tau >= 0:
             self.p, self.v = (a.copy() for a in self.reference(tau))
             self.started = True
 

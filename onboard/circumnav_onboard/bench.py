@@ -12,7 +12,12 @@ after another in one process, so each agent's step is timed as on its own comput
 preempted by the others) but after the others have run (their code and data evict the
 caches, as a busy companion computer's other processes would). Reported per agent: step
 latency (predict + update) p50/p99/max, and the loop's wake-up jitter (wake time minus
-deadline) p50/p99/max.
+deadline) p50/p99/max. The flight log: each agent writes its records (init, predict, update,
+events) to a file in a temporary directory after its step, as the runtime does once the
+setpoint is out (``flight_log=False``: none); ``flightlog_write_us_median`` (and ``_p99``) is
+the time of one record's write (an agent's flush of a step divided by its records: encoding,
+CRCs, ``os.write``), the median over every agent's steps; ``flightlog_records_per_step`` how
+many an agent writes per step. (Moved here from a test: a time is a measurement, not a test.)
 
 Never imports ``circumnav_jax``.
 """
@@ -23,18 +28,25 @@ import argparse
 import gc
 import json
 import os
+import tempfile
 import time
 
 import numpy as np
 
 from .artifacts import load_artifacts
+from .flightlog import FlightLogWriter
 from .runtime import AgentCore, _realtime
 
 __all__ = ["run_bench", "main"]
 
 
 def run_bench(artifacts_dir: str, seconds: float = 30.0, *, realtime_priority: int | None = 10,
-              period_s: float | None = None, gc_control: bool = True) -> dict:
+              period_s: float | None = None, gc_control: bool = True, flight_log: bool = True) -> dict:
+    with tempfile.TemporaryDirectory(prefix="circumnav-bench-") as log_dir:
+        return _run(artifacts_dir, seconds, realtime_priority, period_s, gc_control, log_dir if flight_log else None)
+
+
+def _run(artifacts_dir, seconds, realtime_priority, period_s, gc_control, log_dir) -> dict:
     sched, note = _realtime(realtime_priority)  # first: XLA's threads inherit it
     art = load_artifacts(artifacts_dir)
     N, dt = art.n_agents, period_s or art.dt
@@ -42,7 +54,9 @@ def run_bench(artifacts_dir: str, seconds: float = 30.0, *, realtime_priority: i
     ang = np.linspace(0.0, 2 * np.pi, N, endpoint=False) + 0.3
     pos = target + 3.0 * np.stack([np.cos(ang), np.sin(ang)], -1)
     psi = np.arctan2(target[1] - pos[:, 1], target[0] - pos[:, 0])
-    cores = [AgentCore(art, i, pos) for i in range(N)]
+    logs = [None] * N if log_dir is None else [
+        FlightLogWriter(os.path.join(log_dir, f"agent{i}.cnlog"), {"agent": i, "bench": True}) for i in range(N)]
+    cores = [AgentCore(art, i, pos, log=logs[i]) for i in range(N)]
     R = [0.01, 0.0, 0.01]
     t0 = time.time() + 0.2
     for i, c in enumerate(cores):
@@ -54,6 +68,7 @@ def run_bench(artifacts_dir: str, seconds: float = 30.0, *, realtime_priority: i
         gc.freeze()
         gc.disable()
     lat = np.zeros((n_ticks, N))
+    log_us, log_n = np.full((n_ticks, N), np.nan), np.zeros((n_ticks, N), int)
     jit = np.zeros(n_ticks)
     overruns = 0
     for k in range(n_ticks):
@@ -83,6 +98,11 @@ def run_bench(artifacts_dir: str, seconds: float = 30.0, *, realtime_priority: i
             s = time.perf_counter()
             cmd = c.phase_b(k, t_k, True, True)
             lat[k, i] = (ta[i] + time.perf_counter() - s) * 1e3
+            log_n[k, i] = len(c.log_queue)
+            if c.log is not None and log_n[k, i]:  # after the step, as the runtime once the setpoint is out
+                s = time.perf_counter()
+                c.flush_log()
+                log_us[k, i] = (time.perf_counter() - s) * 1e6 / log_n[k, i]
             c.log_queue.clear()
             if not np.all(np.isfinite(cmd.u)):
                 raise RuntimeError(f"agent {i}: non-finite command in the benchmark")
@@ -92,13 +112,20 @@ def run_bench(artifacts_dir: str, seconds: float = 30.0, *, realtime_priority: i
             gc.collect(0)  # between steps
     if gc_control:
         gc.enable()
+    for w in logs:
+        if w is not None:
+            w.close()
     q = lambda a, p: float(np.percentile(a, p))  # noqa: E731
+    lu = log_us[np.isfinite(log_us)]
     agents = {i: {"p50": q(lat[:, i], 50), "p99": q(lat[:, i], 99), "max": float(lat[:, i].max())} for i in range(N)}
     return {"n_agents": N, "period_s": dt, "ticks": n_ticks, "scheduler": sched, "scheduler_note": note,
             "cpu_count": os.cpu_count(), "step_latency_ms": agents,
             "step_latency_p99_ms": max(a["p99"] for a in agents.values()),
             "jitter_ms": {"p50": q(jit, 50), "p99": q(jit, 99), "max": float(jit.max())},
-            "jitter_p99_ms": q(jit, 99), "overruns": overruns, "warmup_latency_ms": art.warmup_latency_ms}
+            "jitter_p99_ms": q(jit, 99), "overruns": overruns, "warmup_latency_ms": art.warmup_latency_ms,
+            "flightlog_write_us_median": q(lu, 50) if lu.size else None,
+            "flightlog_write_us_p99": q(lu, 99) if lu.size else None,
+            "flightlog_records_per_step": float(log_n[1:].mean()) if log_dir is not None and n_ticks > 1 else 0.0}
 
 
 def main(argv=None) -> int:
@@ -107,16 +134,18 @@ def main(argv=None) -> int:
     p.add_argument("--seconds", type=float, default=30.0)
     p.add_argument("--no-realtime", action="store_true", help="the default scheduler instead of SCHED_FIFO")
     p.add_argument("--gc-in-steps", action="store_true", help="leave Python's garbage collector on during steps")
+    p.add_argument("--no-flight-log", action="store_true", help="no flight log written (its cost not measured)")
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
     r = run_bench(a.artifacts, a.seconds, realtime_priority=None if a.no_realtime else 10,
-                  gc_control=not a.gc_in_steps)
+                  gc_control=not a.gc_in_steps, flight_log=not a.no_flight_log)
     if a.json:
         print(json.dumps(r, indent=2))
     else:
         print(f"{r['n_agents']} agents, {r['ticks']} ticks at {1 / r['period_s']:g} Hz ({r['scheduler']}): step latency "
               f"p99 {r['step_latency_p99_ms']:.3f} ms (worst agent), jitter p99 {r['jitter_p99_ms']:.3f} ms, "
-              f"{r['overruns']} overruns")
+              f"{r['overruns']} overruns" + ("" if r["flightlog_write_us_median"] is None else
+              f", flight log {r['flightlog_write_us_median']:.0f} us per record (median)"))
     return 0
 
 

@@ -20,6 +20,8 @@ def udp_socket(bind: tuple[str, int] | None = None, *, proto: int = socket.IPPRO
       has it), bound to ("0.0.0.0", port) (``bind`` is then not used), the group joined on
       ``interface`` (``IP_ADD_MEMBERSHIP``), ``IP_MULTICAST_TTL`` = ``ttl``,
       ``IP_MULTICAST_LOOP`` on and ``interface`` as the sending interface (``IP_MULTICAST_IF``);
+      on one host (tests, SITL) ``interface`` = "127.0.0.1" joins and sends on lo, which needs no
+      multicast route (the default "0.0.0.0" leaves both to the routing table);
     - otherwise bound to ``bind`` = (host, port) when given (port 0: an ephemeral port); None
       leaves it unbound (a sender);
     - ``blocking``: None leaves the socket blocking, else ``setblocking(blocking)``.

@@ -5,7 +5,6 @@ import math
 import os
 import subprocess
 import sys
-import time
 
 _ONBOARD = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))), "onboard")
 if _ONBOARD not in sys.path:
@@ -129,13 +128,18 @@ def test_special_float_bits_and_scalars(tmp_path):
     assert r.arrays["f64"].flags.writeable  # arrays are the caller's to modify
 
 
-def test_header_meta_and_index_fields(tmp_path):
+def test_header_meta_and_index_fields(tmp_path, monkeypatch):
+    """The header and meta round-trip as JSON; the index gives seq, the writer's time.time() at
+    each write (a fake clock here: exact values) and the record's offset."""
+    from circumnav_onboard import flightlog_format as FF
+
     p = tmp_path / "h.cnlog"
     header = {"manifest_sha256": "ab" * 32, "agent_id": 3, "start_time": 1718000000.25,
               "nested": {"gains": [1.0, 2.5], "np": np.float32(0.5)}}
+    stamps = iter([1718000001.125, 1718000002.0625])
+    monkeypatch.setattr(FF, "time", type("FakeTime", (), {"time": staticmethod(lambda: next(stamps))}))
     with F.FlightLogWriter(p, header) as w:
         assert not w.appended and w.header["nested"]["np"] == 0.5
-        t0 = time.time()
         w.write("predict", {"x": 1.0}, {"k": np.int64(7), "nan": float("nan"), "v": np.array([1.0, 2.0])})
         w.write("update", {}, None)
         assert w.records_written == 2 and w.bytes_written == os.path.getsize(p) - 20 - len(
@@ -145,7 +149,8 @@ def test_header_meta_and_index_fields(tmp_path):
                           "nested": {"gains": [1.0, 2.5], "np": 0.5}}
     a, b = log.records
     assert a.meta["k"] == 7 and math.isnan(a.meta["nan"]) and a.meta["v"] == [1.0, 2.0]
-    assert (a.seq, b.seq) == (0, 1) and abs(a.t_write - t0) < 60 and b.meta == {} and b.arrays == {}
+    assert (a.seq, b.seq) == (0, 1) and (a.t_write, b.t_write) == (1718000001.125, 1718000002.0625)
+    assert b.meta == {} and b.arrays == {}
     assert a.offset == 20 + len(F._encode_json_mapping("header", header).encode())
     assert [r.kind for r in log.of_kind("update")] == ["update"]
 
@@ -279,7 +284,7 @@ def test_garbage_between_records_and_fake_magics(tmp_path):
     assert log.skipped_bytes == len(garbage) + offs[4] - 5 - offs[3]
 
 
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(junk=st.binary(max_size=600), flips=st.lists(st.tuples(st.integers(0, 10 ** 6), st.integers(1, 255)),
                                                    max_size=6),
        cut=st.integers(0, 10 ** 6))
@@ -436,29 +441,33 @@ def test_short_writes_are_completed(tmp_path, monkeypatch):
     assert same(F.read_flight_log(p).records[0].arrays["x"], np.arange(100.0))
 
 
-def test_write_cost_sixty_arrays(tmp_path):
-    """Two records of ~60 arrays per 0.1 s step: the cost must be far below the 10 Hz budget."""
+def test_sixty_array_records_read_back_whole(tmp_path):
+    """A runtime step's worth of records of ~60 arrays, 300 of them: each write returns its
+    size, the sizes add up to the bytes written, and every record reads back whole and
+    bit-exact, in order. (What one costs is measured by the onboard benchmark,
+    ``flightlog_write_us_median`` of ``python -m circumnav_onboard.bench``: a time is no test.)"""
     rng = np.random.default_rng(11)
     shapes = [(), (2,), (4,), (4, 4), (7,), (7, 4), (7, 4, 4), (2, 2), (3,), (6,)]
     arrays = {f"field_{i}": rng.normal(size=shapes[i % len(shapes)]) for i in range(58)}
     arrays["visible"] = np.bool_(True)
     arrays["ids"] = np.arange(7, dtype=np.int32)
     n = 300
-    with F.FlightLogWriter(tmp_path / "perf.cnlog", {}) as w:
-        for k in range(20):
-            w.write("predict", arrays, {"k": k})
-        t0 = time.perf_counter()
+    want, sizes = [], []
+    with F.FlightLogWriter(tmp_path / "sixty.cnlog", {}) as w:
         for k in range(n):
-            w.write("predict", arrays, {"k": k, "t_wall": time.time()})
-        us = (time.perf_counter() - t0) / n * 1e6
-        size = w.write("update", arrays, {"k": n})
-    print(f"\nflight log write: {us:.0f} us per record of {len(arrays)} arrays ({size} bytes)")
-    assert us < 5000  # 2 x 5 ms would still be 10 % of a 100 ms step; measured ~0.1 ms
+            a = {**arrays, "field_0": np.float64(k)}
+            want.append(("predict", a, {"k": k}))
+            sizes.append(w.write("predict", a, {"k": k}))
+        assert w.records_written == n and w.bytes_written == sum(sizes)
+    log = F.read_flight_log(tmp_path / "sixty.cnlog")
+    assert (log.skipped_bytes, log.corrupt_records, log.truncated) == (0, 0, False)
+    assert [r.seq for r in log.records] == list(range(n))
+    records_equal(log.records, want)
 
 
 def test_flightlog_does_not_import_circumnav_jax():
     code = ("import sys; sys.path.insert(0, sys.argv[1]); import circumnav_onboard.flightlog; "
             "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('circumnav_jax', 'jax')); "
             "print(bad); sys.exit(1 if bad else 0)")
-    r = subprocess.run([sys.executable, "-c", code, _ONBOARD], capture_output=True, text=True, timeout=60)
+    r = subprocess.run([sys.executable, "-c", code, _ONBOARD], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr

@@ -12,7 +12,7 @@ if _ONBOARD not in sys.path:
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
-from hypothesis import given, settings, strategies as st  # noqa: E402
+from hypothesis import HealthCheck, given, settings, strategies as st  # noqa: E402
 
 from circumnav_onboard import link as L  # noqa: E402
 
@@ -149,7 +149,7 @@ def test_malformed_reasons(schema):
     assert L.decode(signed, schema, key=KEY) == (None, "non_finite")
 
 
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(data=st.binary(max_size=2000), cut=st.integers(min_value=0, max_value=2000),
        use_key=st.booleans())
 def test_random_and_truncated_bytes_never_raise(data, cut, use_key):
@@ -224,16 +224,20 @@ def test_timeout_drop_and_rejoin(schema):
 
 # -- real sockets ---------------------------------------------------------------------------
 
-def _poll_until(link, n, timeout=2.0):
+def _poll_until(link, n, timeout=60.0, done=None):
+    """Poll until n messages (and ``done()``, if given); the deadline is only for a hang:
+    loopback delivers at once."""
     got, end = [], time.monotonic() + timeout
-    while len(got) < n and time.monotonic() < end:
+    while (len(got) < n or (done is not None and not done())) and time.monotonic() < end:
         got += link.poll()
-        if len(got) < n:
+        if len(got) < n or (done is not None and not done()):
             time.sleep(0.005)
     return got
 
 
 def test_udp_unicast_both_ways(schema):
+    """Four messages each way between two links on loopback: all accepted, in order, exact;
+    an unsigned packet and a short one on the same socket are counted by reason, not raised."""
     a = L.NeighbourLink(1, schema, bind=("127.0.0.1", 0), key=KEY)
     b = L.NeighbourLink(2, schema, bind=("127.0.0.1", 0), key=KEY)
     try:
@@ -257,17 +261,64 @@ def test_udp_unicast_both_ways(schema):
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
             s.sendto(L.encode(schema, 9, 0, time.time(), sent_a[0]), a.address)
             s.sendto(b"\x00" * 3, a.address)
-        deadline = time.monotonic() + 2.0
-        while sum(a.dropped_counts.values()) < 2 and time.monotonic() < deadline:
-            a.poll()
-            time.sleep(0.005)
+        assert _poll_until(a, 0, done=lambda: sum(a.dropped_counts.values()) >= 2) == []
         assert a.dropped_counts["auth_mode"] == 1 and a.dropped_counts["short"] == 1
     finally:
         a.close()
         b.close()
 
 
+def test_udp_socket_multicast_options():
+    """What udp_socket sets for a multicast link on loopback, read back from the kernel (no
+    traffic): bound to the group's port on any address, SO_REUSEADDR (and SO_REUSEPORT: two
+    links on one host), TTL 1, loopback on, 127.0.0.1 the sending interface, and the group
+    joined on that interface (lo): joining it again there is refused (EADDRINUSE), dropping
+    it there works once (a membership joined on "any" would be on the routed interface)."""
+    import errno
+
+    from circumnav_onboard.udp import udp_socket
+
+    group = "239.255.77.13"
+    sock = udp_socket(multicast=(group, 0), interface="127.0.0.1", ttl=1)
+    try:
+        assert sock.getsockname()[0] == "0.0.0.0" and sock.getsockname()[1] > 0
+        assert sock.getsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR) == 1
+        if hasattr(socket, "SO_REUSEPORT"):
+            assert sock.getsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT) == 1
+        assert sock.getsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL) == 1
+        assert sock.getsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP) == 1
+        assert socket.inet_ntoa(sock.getsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, 4)) == "127.0.0.1"
+        lo = socket.inet_aton(group) + socket.inet_aton("127.0.0.1")
+        with pytest.raises(OSError) as e:
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, lo)
+        assert e.value.errno == errno.EADDRINUSE  # already a member on 127.0.0.1
+        sock.setsockopt(socket.IPPROTO_IP, socket.IP_DROP_MEMBERSHIP, lo)  # raises unless a member on lo
+        with pytest.raises(OSError) as e:
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_DROP_MEMBERSHIP, lo)
+        assert e.value.errno == errno.EADDRNOTAVAIL  # the one membership, dropped
+    finally:
+        sock.close()
+    plain = udp_socket(("127.0.0.1", 0), rcvbuf=1 << 18, blocking=False)
+    try:  # the other path: bound where asked, the receive buffer at least as asked, non-blocking
+        assert plain.getsockname()[0] == "127.0.0.1" and not plain.getblocking()
+        assert plain.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF) >= min(1 << 18, _rmem_max())
+        assert plain.getsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP) == 1  # the kernel's default
+    finally:
+        plain.close()
+
+
+def _rmem_max():
+    try:
+        with open("/proc/sys/net/core/rmem_max") as f:
+            return int(f.read())
+    except OSError:
+        return 0
+
+
 def test_udp_multicast_loopback(schema):
+    """Two links on one multicast group over loopback (membership and sending interface
+    127.0.0.1, as udp_socket sets them: this needs no multicast route, so it is no skip): each
+    gets the other's message, and its own, looped back, is dropped as "own"."""
     group = "239.255.77.12"
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
         probe.bind(("127.0.0.1", 0))
@@ -276,24 +327,17 @@ def test_udp_multicast_loopback(schema):
     try:
         for i in (1, 2):
             links.append(L.NeighbourLink(i, schema, multicast=(group, port), interface="127.0.0.1", key=KEY))
-    except OSError as e:
-        for lk in links:
-            lk.close()
-        pytest.skip(f"multicast not available on loopback here: {e}")
-    a, b = links
-    try:
+        a, b = links
         f = make_fields(np.random.default_rng(10), schema)
-        a.send(f)
-        b.send(f)
-        got_b = _poll_until(b, 1, timeout=1.0)
-        got_a = _poll_until(a, 1, timeout=1.0)
-        if not got_a and not got_b and not (a.dropped_counts or b.dropped_counts):
-            pytest.skip("multicast on loopback delivers nothing here (no multicast route on lo)")
+        assert a.send(f) and b.send(f)
+        got_b = _poll_until(b, 1, done=lambda: b.dropped_counts["own"] >= 1)
+        got_a = _poll_until(a, 1, done=lambda: a.dropped_counts["own"] >= 1)
         assert [m.sender for m in got_b] == [1] and [m.sender for m in got_a] == [2]
         assert a.dropped_counts["own"] == 1 and b.dropped_counts["own"] == 1  # own packets looped back
+        assert a.send_errors == b.send_errors == 0
     finally:
-        a.close()
-        b.close()
+        for lk in links:
+            lk.close()
 
 
 # -- config and isolation -------------------------------------------------------------------
@@ -315,5 +359,5 @@ def test_link_does_not_import_circumnav_jax():
     code = ("import sys; sys.path.insert(0, sys.argv[1]); import circumnav_onboard.link; "
             "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('circumnav_jax', 'jax')); "
             "print(bad); sys.exit(1 if bad else 0)")
-    r = subprocess.run([sys.executable, "-c", code, _ONBOARD], capture_output=True, text=True, timeout=60)
+    r = subprocess.run([sys.executable, "-c", code, _ONBOARD], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr

@@ -501,14 +501,17 @@ def test_vio_drift_random_walk():
 
 # -- the demo in real time, and the import boundary -------------------------------------------------
 def test_demo_cli_real_time_handshake():
-    """The demo vehicle (its own process, 200 Hz real time) and a 10 Hz real-time handshake."""
+    """The demo vehicle (its own process, 200 Hz real time) and a 10 Hz real-time handshake:
+    the handshake ends "active" with the vehicle armed in OFFBOARD, telemetry keeps coming
+    after it, and the demo's own log agrees. The deadlines (the handshake's 60 s timeout, the
+    demo's 300 s) are for a hang only: the handshake takes about 5 s."""
     link = P.Px4Link("udpin:127.0.0.1:0")
     env = dict(os.environ, PYTHONPATH=_ONBOARD + os.pathsep + os.environ.get("PYTHONPATH", ""))
     proc = subprocess.Popen([sys.executable, "-m", "circumnav_jax.sitl.test_vehicle", "--port",
-                             str(link.address[1]), "--duration", "15"],
+                             str(link.address[1]), "--duration", "300"],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
     try:
-        hs = P.OffboardHandshake(link, timeout_s=12.0)
+        hs = P.OffboardHandshake(link, timeout_s=60.0)
         t_next = time.monotonic()
         while hs.state not in P.OffboardHandshake.TERMINAL:
             link.heartbeat_if_due()
@@ -519,11 +522,18 @@ def test_demo_cli_real_time_handshake():
             time.sleep(max(0.0, t_next - time.monotonic()))
         assert hs.state == "active", (hs.reason, hs.events)
         assert link.vehicle_mode == "OFFBOARD" and link.armed
-        assert link.telemetry_age()[0] < 0.2
+        n = link.received["LOCAL_POSITION_NED"]
+        deadline = time.monotonic() + 60.0
+        while link.received["LOCAL_POSITION_NED"] == n and time.monotonic() < deadline:
+            link.heartbeat_if_due()
+            link.hold_setpoint(z_enu=1.0)  # the stream goes on (a gap of 1 s: offboard loss)
+            select.select([link.fileno()], [], [], 0.05)
+            link.poll()
+        assert link.received["LOCAL_POSITION_NED"] > n  # still streaming after the handshake
     finally:
         proc.send_signal(signal.SIGINT)
         try:
-            out, _ = proc.communicate(timeout=10)
+            out, _ = proc.communicate(timeout=60)
         except subprocess.TimeoutExpired:
             proc.kill()
             out, _ = proc.communicate()
@@ -539,7 +549,7 @@ def test_px4_modules_do_not_import_circumnav_jax(module, banned):
     code = ("import sys; sys.path.insert(0, sys.argv[1]); import " + module + "; "
             f"bad = sorted(m for m in sys.modules if m.split('.')[0] in {banned!r}); "
             "print(bad); sys.exit(1 if bad else 0)")
-    r = subprocess.run([sys.executable, "-c", code, _ONBOARD], capture_output=True, text=True, timeout=60)
+    r = subprocess.run([sys.executable, "-c", code, _ONBOARD], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr
 
 

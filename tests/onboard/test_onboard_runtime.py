@@ -185,7 +185,9 @@ def test_bad_configs_rejected(art, tmp_path):
 
 def test_runtime_turns_pixel_detections_into_q(art, tmp_path):
     """With the config key ``detections`` the runtime receives the detector's messages itself and
-    converts fresh ones with the exported ``detect`` function at the current yaw."""
+    converts fresh ones with the exported ``detect`` function at the current yaw; an unsure one
+    and a stale one (5 s old) are rejected. The drain is given its time (``now`` = the fresh
+    detection's stamp + 0.01 s), so freshness does not depend on how long delivery takes."""
     import socket
     import time
 
@@ -207,11 +209,10 @@ def test_runtime_turns_pixel_detections_into_q(art, tmp_path):
             s.sendto(D.encode_binary(fresh._replace(confidence=0.2)), rt.detections.address)  # too unsure
             s.sendto(D.encode_binary(fresh._replace(timestamp_s=now - 5.0)), rt.detections.address)  # stale
             s.sendto(D.encode_binary(fresh), rt.detections.address)
-        for _ in range(100):
-            rt._drain(time.time(), 0)
-            if rt.core.det is not None:
-                break
-            time.sleep(0.01)
+        deadline = time.monotonic() + 60.0  # only a hang reaches it: loopback delivers at once
+        while rt.core.det is None and time.monotonic() < deadline:
+            rt._drain(now + 0.01, 0)
+            time.sleep(0.001)
         t, visible, q, R = rt.core.det
         assert visible and t == now and rt.core.counts["detections_rejected"] == 2
         np.testing.assert_allclose(q, di.detection_to_q_i0(fresh, 0.7, now), rtol=1e-12)

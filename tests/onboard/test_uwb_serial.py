@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import HealthCheck, given, settings, strategies as st
 
 _ONBOARD = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))), "onboard")
 if _ONBOARD not in sys.path:
@@ -21,7 +21,7 @@ if _ONBOARD not in sys.path:
 from circumnav_onboard import uwb_serial as us  # noqa: E402
 
 DATA = pathlib.Path(__file__).parent.parent / "data"
-FAST = settings(max_examples=60, deadline=None)
+FAST = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])  # no timing
 
 # ---------------------------------------------------------------------------------------
 # strategies: frames whose values lie on the protocol's grid (so decode(encode(f)) == f)
@@ -381,7 +381,7 @@ def test_serial_reader_on_a_loopback_port():
     try:
         port.write(b"\x00\x55garbage" + b"".join(us.encode_frame(f) for f in fs))
         parser = us.LinkTrackParser()
-        got = list(us.read_serial_frames(port, parser=parser, max_frames=20, max_idle_s=2.0))
+        got = list(us.read_serial_frames(port, parser=parser, max_frames=20, max_idle_s=60.0))  # a hang only
         assert got == fs and port.is_open  # a port passed in is left open
         assert parser.stats.bytes_skipped == 9
     finally:
@@ -403,11 +403,9 @@ def test_serial_range_source_on_a_pty():
         other = us.NodeFrame3(role=1, id=7, local_time_ms=5, system_time_ms=5, voltage_v=5.0,
                               nodes=(us.NodeRecord(2, 2, 8.0),))
         _os.write(master, b"\x00\x55garbage" + us.encode_frame(own) + us.encode_frame(other))
-        got = []
-        for _ in range(50):
+        got, deadline = [], time.monotonic() + 60.0  # only a hang reaches it (the pty hands bytes on at once)
+        while (len(got) < 2 or src.counts["other_module"] < 1) and time.monotonic() < deadline:
             got += src.poll()
-            if len(got) >= 2:
-                break
             time.sleep(0.01)
         assert got == [(1, 3.125), (2, 4.5)]
         assert src.counts["unknown_node"] == 1 and src.counts["other_module"] == 1

@@ -94,6 +94,8 @@ def test_decode_rejects_and_never_raises():
 
 
 def test_receiver_poll_counts_drops_and_gaps():
+    """Five datagrams in: the three for this agent in order, the other agent's and the garbage
+    counted as drops by reason, the two skipped sequence numbers counted as a gap."""
     with F.FeedReceiver(("127.0.0.1", 0), own_id=1) as rx:
         tx = F.FeedSender(rx.address)
         tx.send_range(1, 0, 2.0, 1.0)
@@ -102,9 +104,9 @@ def test_receiver_poll_counts_drops_and_gaps():
         tx.send_detection(1, True, [1.0, 0.0], [0.1, 0.0, 0.1], 1.2)
         tx.send_range(2, 0, 1.0, 1.3)  # for another agent
         tx.sock.sendto(b"garbage", rx.address)
-        deadline = time.time() + 1.0
+        deadline = time.monotonic() + 60.0  # only a hang reaches it: loopback delivers at once
         got = []
-        while time.time() < deadline and len(got) + sum(rx.dropped_counts.values()) < 5:
+        while time.monotonic() < deadline and len(got) + sum(rx.dropped_counts.values()) < 5:
             got += rx.poll()
             time.sleep(0.002)
         tx.close()
@@ -288,17 +290,17 @@ def free_udp_ports(n):
 
 
 def drain_while(rxs, thread, mav_socks=()):
-    """Poll the feed receivers and the vehicles' MAVLink ports (arrival time, first byte)."""
+    """Poll the feed receivers and the vehicles' MAVLink ports (whole datagrams) while the world runs."""
     got = [[] for _ in rxs]
     mav = [[] for _ in mav_socks]
 
     def once():
         for i, rx in enumerate(rxs):
-            got[i] += [(time.time(), k, f) for k, f in rx.poll()]
+            got[i] += rx.poll()
         for i, s in enumerate(mav_socks):
             try:
                 while True:
-                    mav[i].append((time.time(), s.recv(4096)[0]))
+                    mav[i].append(s.recv(4096))
             except BlockingIOError:
                 pass
 
@@ -309,25 +311,35 @@ def drain_while(rxs, thread, mav_socks=()):
     return got, mav
 
 
+def ticks_of(stamps, t0):
+    """World tick numbers of feed timestamps (t0 + k DT)."""
+    return np.round((np.asarray(stamps, float) - t0) / C.DT).astype(int)
+
+
 @pytest.fixture(scope="module")
 def short_run(tmp_path_factory):
-    """2 agents, 2.6 s from t0 = now + 0.3, agent 1 fails 1.6 s after t0."""
+    """2 agents, 2.6 s from t0 = now + 1.5, agent 1 fails 1.6 s after t0.
+
+    Everything checked on this run is on the world's own clock (tick numbers, the feed's
+    timestamps, the test vehicles' clock), none of it on the wall clock: it holds on a loaded
+    machine. The world must start before t0 (1.5 s to start a thread: only a hang misses it)."""
     out = tmp_path_factory.mktemp("sitl")
     p = free_udp_ports(4)
     mav_socks = []
     for port in p[:2]:
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)  # a stalled reader loses nothing
         s.bind(("127.0.0.1", port))
         s.setblocking(False)
         mav_socks.append(s)
     rxs = [F.FeedReceiver(("127.0.0.1", port), own_id=i, rcvbuf=1 << 20) for i, port in enumerate(p[2:])]
-    C.default_config()  # the study's defaults import JAX (seconds): not inside the timed run
+    C.default_config()  # the study's defaults import JAX (seconds): not inside the run
     W._default_vehicle_factory()  # nor the vehicles' MAVLink (pymavlink) import
-    t0 = time.time() + 0.3
+    t0 = time.time() + 1.5
     # max_backlog_s: a loaded machine (the PX4 test beside this one) stalled the world 1.2 s, and the
     # default 0.25 s backlog then skips ticks (their rows and samples missing, by design); with a
-    # backlog longer than the run every tick runs, late ones at once, so what is checked below (ticks,
-    # rows, 200 Hz on the world's own clock) does not depend on the load
+    # backlog longer than the run every tick runs, late ones at once, so that every tick's samples,
+    # rows and telemetry exist whatever the load
     cfg = dict(n_agents=2, t0=t0, duration_s=2.6, fail_slot=1, fail_at_s=1.6, seed=3, mav_ports=p[:2],
                feed_ports=p[2:], out_dir=str(out), path=dict(speed=0.0, jitter=0.0), occluders=dict(circles=[]),
                max_backlog_s=60.0)
@@ -339,24 +351,26 @@ def short_run(tmp_path_factory):
     gaps = [rx.seq_gaps for rx in rxs]
     for s in mav_socks + rxs:
         s.close()
-    return dict(cfg=cfg, res=res, got=got, mav=mav, out=out, t0=t0, gaps=gaps)
+    first = res["timing"]["first_tick"]
+    assert first < 0, f"the world started {first * C.DT:.2f} s after t0: the machine stalled for > 1.5 s"
+    return dict(cfg=cfg, res=res, got=got, mav=mav, out=out, t0=t0, gaps=gaps, first=first)
+
+
+K_FAIL, K_END = 320, 520  # the failure's tick (1.6 s) and the last tick (2.6 s)
 
 
 def test_run_world_feeds(short_run):
-    cfg, res, got, t0 = short_run["cfg"], short_run["res"], short_run["got"], short_run["t0"]
-    fail_wall = t0 + cfg["fail_at_s"]
-    ranges = [[f for _, k, f in g if k == "range"] for g in got]
-    dets = [[f for _, k, f in g if k == "detection"] for g in got]
+    """On the world's clock: one range per tick per link from the first tick to the one before the
+    failure, to both ends (the same value), none after; detections every 20th tick, agent 1's
+    none from the failure on; the noise model's statistics; every packet arrived."""
+    cfg, res, got, t0, first = (short_run[k] for k in ("cfg", "res", "got", "t0", "first"))
+    ranges = [[f for k, f in g if k == "range"] for g in got]
+    dets = [[f for k, f in g if k == "detection"] for g in got]
     for i in range(2):
-        ts = np.array([f["timestamp"] for f in ranges[i]])
-        before = ts[ts < fail_wall]
-        # 200 Hz per link on the world's clock (timestamps are the ticks' deadlines) while both are alive
-        rate = before.size / (fail_wall - before[0])
-        assert 190 < rate < 210, rate
-        assert np.all(np.diff(before) > 0.004)
+        ks = ticks_of([f["timestamp"] for f in ranges[i]], t0)
+        # 200 Hz per link on the world's clock while both are alive: every tick, in order, once
+        np.testing.assert_array_equal(ks, np.arange(first, K_FAIL))
         assert all(f["peer"] == 1 - i and f["agent"] == i for f in ranges[i])
-        # nothing to or from the failed slot after the failure
-        assert ts.max() < fail_wall + 1e-6
         d = np.array([f["range"] for f in ranges[i]])
         # start: 3 m half circle of 2 agents -> 6 m apart; sigma 0.1, 2 % outliers of U(0.3, 1.5)
         assert np.median(d) == pytest.approx(6.0, abs=0.03)
@@ -367,21 +381,22 @@ def test_run_world_feeds(short_run):
     b = {f["timestamp"]: f["range"] for f in ranges[1]}
     assert a == b
     # detections at 10 Hz; the target (speed 0) is 3 m ahead of each agent: visible, q = p_i - p_0
-    d0 = dets[0]
-    ts = np.array([f["timestamp"] for f in d0])
-    assert np.allclose(np.diff(ts), 0.1, atol=1e-6)
-    assert (t0 + cfg["duration_s"] - ts[0]) * 10 == pytest.approx(len(d0) - 1, abs=1.01)
-    assert all(f["visible"] for f in d0)
-    q = np.array([f["q"] for f in d0])
+    k20 = -(-first // 20) * 20  # the first multiple of 20 the world ran
+    np.testing.assert_array_equal(ticks_of([f["timestamp"] for f in dets[0]], t0), np.arange(k20, K_END + 1, 20))
+    np.testing.assert_array_equal(ticks_of([f["timestamp"] for f in dets[1]], t0), np.arange(k20, K_FAIL, 20))
+    assert all(f["visible"] for f in dets[0])
+    q = np.array([f["q"] for f in dets[0]])
     np.testing.assert_allclose(q.mean(0), [0.0, 3.0], atol=0.1)  # agent 0 at the target + (0, 3) (ENU)
-    assert max(f["timestamp"] for f in dets[1]) < fail_wall + 1e-6
     assert short_run["gaps"] == [0, 0]  # every packet arrived
     assert res["counts"]["ranges_sent"] == sum(len(r) for r in ranges)
     assert res["counts"]["detections_sent"] == sum(len(d) for d in dets)
 
 
 def test_run_world_outputs(short_run):
-    res, out = short_run["res"], short_run["out"]
+    """truth.npz: the 27 rows of 0 .. 2.6 s, agent 1 dead from 1.6 s; world.json: every tick run
+    once (none skipped, whatever the load), the failure and the crash at 1.6 s on the world's
+    clock, the counts consistent with the feed; overruns and jitter reported, not bounded."""
+    res, out, first = short_run["res"], short_run["out"], short_run["first"]
     truth = dict(np.load(out / "truth.npz"))
     assert truth["t"][0] == 0.0 and truth["t"][-1] == pytest.approx(2.6) and len(truth["t"]) == 27
     assert truth["pos"].shape == (27, 2, 2) and truth["alive"].shape == (27, 2)
@@ -397,27 +412,47 @@ def test_run_world_outputs(short_run):
     with open(out / "world.json") as f:
         wj = json.load(f)
     assert wj["counts"]["ranges_sent"] == res["counts"]["ranges_sent"] > 0
-    # overruns (ticks started more than a period late) depend on the machine's load: counted,
-    # not bounded here (a wall-clock threshold); a skipped backlog (> 0.25 s behind) would lose rows
-    assert 0 <= wj["counts"]["overruns"] <= wj["counts"]["ticks"] and wj["counts"]["skipped_ticks"] == 0
-    assert wj["tick_jitter_p99_ms"] >= 0.0  # reported; its size depends on the load (the benchmark's business)
+    # every tick from the first to the last ran exactly once; both alive before the failure's tick
+    assert wj["counts"]["ticks"] == wj["timing"]["ticks"] == K_END + 1 - first
+    assert wj["counts"]["skipped_ticks"] == 0 and wj["counts"]["truth_rows"] == 27
+    assert wj["counts"]["link_samples"]["0-1"] == K_FAIL - first
+    assert wj["counts"]["link_samples"]["0-1"] * 2 == wj["counts"]["ranges_sent"]
+    # overruns (ticks started more than a period late) and the jitter depend on the machine's load:
+    # reported (the benchmark's business), not bounded here
+    assert 0 <= wj["counts"]["overruns"] <= wj["counts"]["ticks"] and wj["tick_jitter_p99_ms"] >= 0.0
     assert wj["metrics"]["fail_at_s"] == pytest.approx(1.6) and wj["metrics"]["n_live_final"] == 1
     assert wj["failure"] == {"slot": 1, "at_s": pytest.approx(1.6)}
-    assert any("failed" in e["text"] for e in wj["events"])
+    assert [(e["t"], e["agent"]) for e in wj["events"] if "failed" in e["text"]] == [(pytest.approx(1.6), 1)]
     assert os.path.getsize(out / "world.png") > 10_000
-    assert res["timing"]["ticks"] > 500
-    assert wj["counts"]["link_samples"]["0-1"] * 2 == wj["counts"]["ranges_sent"]
-    assert any("crash" in e["text"] and e["agent"] == 1 and e["t_rel"] == pytest.approx(1.6, abs=0.02)
-               for e in wj["vehicle_events"])
+    # the test vehicle's crash, on its clock (the world's): at the failure's tick exactly
+    crash = [e for e in wj["vehicle_events"] if "crash" in e["text"]]
+    assert [e["agent"] for e in crash] == [1] and crash[0]["t_rel"] == pytest.approx(1.6, abs=1e-6)
 
 
 def test_run_world_vehicles_speak_mavlink(short_run):
-    """Each vehicle sends MAVLink 2 (0xFD) to its mav port; the failed one falls silent."""
-    mav, fail_wall = short_run["mav"], short_run["t0"] + short_run["cfg"]["fail_at_s"]
+    """Each vehicle sends MAVLink 2 (0xFD) from its system id to its mav port: LOCAL_POSITION_NED
+    at 50 Hz on the world's clock (time_boot_ms of the vehicles' shared boot) from before t0;
+    the failed one's last at its failure, nothing after; the other's to the end of the run."""
+    from circumnav_onboard.px4 import mavlink
+
+    mav, wj = short_run["mav"], short_run["res"]
+    boot = wj["timing"]["vehicle_boot_s"]  # the vehicles' boot on the world's clock, from t0
+    last = []
     for i in range(2):
-        assert len(mav[i]) > 50 and all(b == 0xFD for _, b in mav[i])
-    assert max(t for t, _ in mav[1]) < fail_wall + 0.05
-    assert max(t for t, _ in mav[0]) > fail_wall + 0.5
+        assert len(mav[i]) > 0 and all(d[0] == 0xFD for d in mav[i])
+        parser = mavlink.MAVLink(None)
+        msgs = [m for d in mav[i] for m in parser.parse_buffer(d) or []]
+        assert len(msgs) == len(mav[i]) and {m.get_srcSystem() for m in msgs} == {i + 1}
+        ms = np.array([m.time_boot_ms for m in msgs if m.get_type() == "LOCAL_POSITION_NED"])
+        assert ms.size > 0 and np.all(np.diff(ms) > 0)
+        gaps = np.diff(ms)  # 20 ms; a deadline landing a float's width before a tick waits for the next (5 ms)
+        assert np.all((gaps >= 14) & (gaps <= 26)) and abs(np.mean(gaps) - 20.0) < 0.5, gaps
+        t = boot + ms / 1e3  # seconds from t0, on the world's clock
+        assert t[0] < 0.0
+        last.append(t[-1])
+        assert sum(m.get_type() == "HEARTBEAT" for m in msgs) >= 1
+    assert 1.6 - 0.026 <= last[1] <= 1.6 + 0.001  # it spoke until its failure, not after
+    assert last[0] >= 2.6 - 0.026  # the other spoke to the end
 
 
 def cfg_target_start():
@@ -427,47 +462,71 @@ def cfg_target_start():
 
 
 def test_stop_event_ends_cleanly(tmp_path):
+    """A stop event set once the world has written 3 truth rows ends a 600 s run at once: the
+    run returns (a 60 s deadline, which only a hang reaches), stopped early, with every row
+    made so far (0.0, 0.1, ...) in truth.npz and world.json written."""
     p = free_udp_ports(4)
     stop = threading.Event()
-    cfg = dict(n_agents=2, t0=time.time() + 0.1, duration_s=60.0, mav_ports=p[:2], feed_ports=p[2:],
-               out_dir=str(tmp_path), plot=False)
-    threading.Timer(0.6, stop.set).start()
-    t = time.time()
-    res = W.run_world(cfg, stop)
-    assert time.time() - t < 5.0 and res["stopped_early"]
+    cfg = C.validate_config(dict(n_agents=2, t0=time.time() + 0.1, duration_s=600.0, mav_ports=p[:2],
+                                 feed_ports=p[2:], out_dir=str(tmp_path), plot=False))
+    world = W.World(cfg)
+    res = {}
+
+    def run():
+        try:
+            res.update(world.run(stop))
+        finally:
+            world.close()
+
+    thread = threading.Thread(target=run)
+    thread.start()
+    deadline = time.monotonic() + 60.0
+    while world.counts["truth_rows"] < 3 and thread.is_alive() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    stop.set()
+    thread.join(timeout=60.0)
+    assert not thread.is_alive() and res["stopped_early"]
     truth = np.load(tmp_path / "truth.npz")
-    assert 3 <= len(truth["t"]) <= 7 and (tmp_path / "world.json").exists()
+    n = res["counts"]["truth_rows"]
+    assert 3 <= n < 6000 and len(truth["t"]) == n and (tmp_path / "world.json").exists()
+    np.testing.assert_allclose(truth["t"], np.arange(n) * 0.1, atol=1e-9)
 
 
 def test_cli_sigterm_writes_outputs(tmp_path):
-    """python -m circumnav_jax.sitl.world CONFIG.json: started after t0 (the target already on
-    its path), flushed during the run, ended by SIGTERM with its outputs written."""
+    """python -m circumnav_jax.sitl.world CONFIG.json: started after t0 (t0 is a second in the
+    past: the target already on its path), flushed during the run, ended by SIGTERM with its
+    outputs written. The signal goes once a periodic flush holds 4 rows (deadlines of 300 s, as
+    the SITL's start-up timeout: the process imports JAX; only a hang reaches them)."""
     import signal
     import subprocess
 
     p = free_udp_ports(4)
-    cfg = dict(n_agents=2, t0=time.time() + 0.2, duration_s=600.0, mav_ports=p[:2], feed_ports=p[2:],
+    cfg = dict(n_agents=2, t0=time.time() - 1.0, duration_s=600.0, mav_ports=p[:2], feed_ports=p[2:],
                out_dir=str(tmp_path / "o"), flush_every_s=0.5, plot=False, _comment="keys with _ are ignored")
     (tmp_path / "c.json").write_text(json.dumps(cfg))
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([os.path.dirname(_ONBOARD), os.environ.get("PYTHONPATH", "")]))
     proc = subprocess.Popen([sys.executable, "-m", "circumnav_jax.sitl.world", str(tmp_path / "c.json")],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    flushed = 0
     try:
-        deadline = time.time() + 30
-        while not (tmp_path / "o" / "truth.npz").exists() and time.time() < deadline and proc.poll() is None:
+        deadline = time.monotonic() + 300.0
+        while flushed < 4 and time.monotonic() < deadline and proc.poll() is None:
             time.sleep(0.05)
-        assert (tmp_path / "o" / "truth.npz").exists()  # the periodic flush
-        time.sleep(0.3)
+            try:
+                flushed = len(np.load(tmp_path / "o" / "truth.npz")["t"])  # written whole (os.replace)
+            except FileNotFoundError:
+                pass
+        assert flushed >= 4  # the periodic flush
         proc.send_signal(signal.SIGTERM)
-        out, err = proc.communicate(timeout=20)
+        out, err = proc.communicate(timeout=300)
     finally:
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 0, err
     assert json.loads(out)["stopped_early"] is True
     wj = json.loads((tmp_path / "o" / "world.json").read_text())
-    assert wj["stopped_early"] and wj["timing"]["started_late_s"] > 0 and wj["counts"]["flushes"] >= 1
+    assert wj["stopped_early"] and wj["timing"]["started_late_s"] > 1.0 and wj["counts"]["flushes"] >= 1
     truth = np.load(tmp_path / "o" / "truth.npz")
-    assert truth["t"][0] > 0 and len(truth["t"]) == wj["counts"]["truth_rows"] >= 4
+    assert truth["t"][0] > 1.0 and len(truth["t"]) == wj["counts"]["truth_rows"] >= flushed
     p0, _ = npl.waypoint_reference(truth["t"][0], truth["waypoints"], 0.5)  # late start: on the path already
     np.testing.assert_allclose(truth["target"][0], p0, atol=0.05)
