@@ -157,17 +157,27 @@ def run_closed_loop_bench(trials: int = 4096, steps: int = 600, numpy_trials=(25
     filterpy measured in this process. NumPy runs at each batch size in ``numpy_trials``
     and the ratio uses its fastest (its rate peaks at about a thousand trials: smaller
     batches pay Python's per-call cost, larger ones fall out of the caches)."""
+    missing = filterpy_missing()
     out = {}
     for n in agents:
         j = jax_rate(n, trials, steps, repeats, dtype)
         sizes = (numpy_trials,) if np.isscalar(numpy_trials) else tuple(numpy_trials)
         runs = [numpy_rate(n, m, numpy_steps, max(1, repeats - 1)) for m in sizes]
         npr = dict(max(runs, key=lambda r: r["trial_steps_per_s"]), by_trials=runs)
-        fp = filterpy_rate(n, filterpy_trials, filterpy_steps)
+        fp = {"skipped": missing} if missing else filterpy_rate(n, filterpy_trials, filterpy_steps)
         out[str(n)] = {"trial_steps_per_s": j["trial_steps_per_s"], "ratio_vs_numpy": j["trial_steps_per_s"] / npr["trial_steps_per_s"],
-                       "ratio_vs_filterpy": j["trial_steps_per_s"] / fp["trial_steps_per_s"],
+                       "ratio_vs_filterpy": None if missing else j["trial_steps_per_s"] / fp["trial_steps_per_s"],
                        "compile_seconds": j["compile_seconds"], "jax": j, "numpy": npr, "filterpy": fp}
     return out
+
+
+def filterpy_missing() -> str | None:
+    """Why the filterpy baseline cannot run (it is an optional extra), or None when it can."""
+    import importlib.util
+
+    if importlib.util.find_spec("filterpy") is None:
+        return 'filterpy is not installed (pip install "circumnav-jax[bench]")'
+    return None
 
 
 def float32_vs_float64(trials: int = 4096, steps: int = 600, repeats: int = 3) -> dict:

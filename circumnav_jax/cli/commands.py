@@ -225,6 +225,9 @@ def cmd_bench(args) -> int:
     dtype = np.float32 if args.float32 else np.float64
     t0 = time.perf_counter()
     r = bench_filters.run(trials=args.trials, steps=args.steps, repeats=args.repeats, dtype=dtype)
+    r["skipped"] = {}  # sections whose baseline library is not installed: named, not crashed
+    if args.closed_loop_trials > 0 and bench_closed_loop.filterpy_missing():
+        r["skipped"]["closed_loop.filterpy"] = bench_closed_loop.filterpy_missing()
     if args.closed_loop_trials > 0:
         say = (lambda m: None) if args.json else print
         say("closed loop (N = 3, 6) against the NumPy batched and filterpy loops ...")
@@ -257,9 +260,11 @@ def cmd_bench(args) -> int:
               f"{r['modified_kf_steps_per_s'] / 1e6:.2f} M filter-steps/s (median of {r['repeats']})")
         print(f"numpy batched oracle: {r['numpy_oracle_steps_per_s'] / 1e6:.3f} M filter-steps/s")
         for n, c in r.get("closed_loop", {}).items():
+            fp = "filterpy skipped" if c["ratio_vs_filterpy"] is None else f"{c['ratio_vs_filterpy']:.0f}x filterpy loop"
             print(f"closed loop N = {n}: {c['trial_steps_per_s'] / 1e3:.0f} k trial-steps/s, "
-                  f"{c['ratio_vs_numpy']:.1f}x NumPy batched, {c['ratio_vs_filterpy']:.0f}x filterpy loop, "
-                  f"compile {c['compile_seconds']:.1f} s")
+                  f"{c['ratio_vs_numpy']:.1f}x NumPy batched, {fp}, compile {c['compile_seconds']:.1f} s")
+        for k, why in r["skipped"].items():
+            print(f"skipped {k}: {why}")
         if "tuning" in r:
             c = r["tuning"]
             print(f"tuning gradient step ({c['trials']} trials x {c['steps']} steps): {c['grad_step_seconds_median']:.3f} s"

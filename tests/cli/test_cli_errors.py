@@ -102,3 +102,16 @@ def _parser_with(func):
         sub.choices["bench"].set_defaults(func=func)
         return p
     return build
+
+
+def test_bench_names_a_missing_filterpy_instead_of_crashing(monkeypatch):
+    """filterpy is an optional extra: without it the closed-loop benchmark's filterpy section is
+    reported as skipped, with the extra that installs it (checked before any benchmarking)."""
+    import importlib.util
+
+    from circumnav_jax.bench import closed_loop as bcl
+
+    assert bcl.filterpy_missing() is None  # the test extra installs it
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "filterpy" else real(name, *a))
+    assert 'circumnav-jax[bench]' in bcl.filterpy_missing()
