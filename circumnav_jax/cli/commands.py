@@ -347,7 +347,9 @@ def cmd_bench_onboard(args) -> int:
         print(f"{r['n_agents']} agents, {r['ticks']} ticks at 10 Hz ({r['scheduler']}, {r['cpu_count']} cores): "
               f"step latency p99 {r['step_latency_p99_ms']:.3f} ms (worst agent; p50 "
               f"{max(a['p50'] for a in r['step_latency_ms'].values()):.3f}), wake-up jitter p99 "
-              f"{r['jitter_p99_ms']:.3f} ms, {r['overruns']} overruns")
+              f"{r['jitter_p99_ms']:.3f} ms, {r['overruns']} overruns"
+              + (f"; flight-log write {r['flightlog_write_us_median']:.0f} us per record (median)"
+                 if r.get("flightlog_write_us_median") is not None else ""))
     return 0
 
 
