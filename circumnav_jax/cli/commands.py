@@ -226,8 +226,9 @@ def cmd_bench(args) -> int:
     t0 = time.perf_counter()
     r = bench_filters.run(trials=args.trials, steps=args.steps, repeats=args.repeats, dtype=dtype)
     r["skipped"] = {}  # sections whose baseline library is not installed: named, not crashed
-    if args.closed_loop_trials > 0 and bench_closed_loop.filterpy_missing():
-        r["skipped"]["closed_loop.filterpy"] = bench_closed_loop.filterpy_missing()
+    missing = bench_closed_loop.filterpy_missing() if args.closed_loop_trials > 0 else None
+    if missing:
+        r["skipped"]["closed_loop.filterpy"] = missing
     if args.closed_loop_trials > 0:
         say = (lambda m: None) if args.json else print
         say("closed loop (N = 3, 6) against the NumPy batched and filterpy loops ...")

@@ -104,6 +104,19 @@ def inv2(S):
 
 
 
+def _unit_lower_inverse(L, n: int):
+    """The strictly lower entries of L^-1 for a unit lower-triangular L (nested lists; the
+    diagonal is 1 and the upper entries are None), by forward substitution column by column."""
+    M = [[None] * n for _ in range(n)]
+    for j in range(n):
+        for i in range(j + 1, n):
+            m = -L[i][j]
+            for k in range(j + 1, i):
+                m = m - L[i][k] * M[k][j]
+            M[i][j] = m
+    return M
+
+
 def _inv_sym_ldl(S):
     """Inverse of a symmetric positive definite n x n (entries above the diagonal are used) by
     S = L D L' (unit lower L, no pivoting): Y = L^-T D^-1 L^-1, computed on the upper triangle,
@@ -144,13 +157,7 @@ def _inv_sym_ldl(S):
                 w = w - W[i][k] * L[j][k]
             W[i][j] = w
             L[i][j] = w * idv[j]
-    M = [[None] * n for _ in range(n)]  # L^-1 below the (unit) diagonal
-    for j in range(n):
-        for i in range(j + 1, n):
-            m = -L[i][j]
-            for k in range(j + 1, i):
-                m = m - L[i][k] * M[k][j]
-            M[i][j] = m
+    M = _unit_lower_inverse(L, n)  # L^-1 below the (unit) diagonal
     N = [[M[k][i] * idv[k] if i < k else None for i in range(n)] for k in range(n)]  # D^-1 L^-1
     out = [[None] * n for _ in range(n)]
     for i in range(n):  # Y[i][j] = sum_{k >= j} M[k][i] idv[k] M[k][j], i <= j, M[k][k] = 1
@@ -274,13 +281,7 @@ def _inv_lu(A):
             for k in range(j):
                 v = v - L[i][k] * U[k][j]
             L[i][j] = v * iu[j]
-    Li = [[None] * n for _ in range(n)]  # L^-1 below the (unit) diagonal
-    for j in range(n):
-        for i in range(j + 1, n):
-            m = -L[i][j]
-            for k in range(j + 1, i):
-                m = m - L[i][k] * Li[k][j]
-            Li[i][j] = m
+    Li = _unit_lower_inverse(L, n)  # L^-1 below the (unit) diagonal
     Ui = [[None] * n for _ in range(n)]  # U^-1 on and above the diagonal
     for j in range(n):
         Ui[j][j] = iu[j]
