@@ -208,6 +208,10 @@ def build_parser() -> argparse.ArgumentParser:
     fa.add_argument("--out", default="faults_out", help="directory for report.md, results.json and figures")
     fa.add_argument("--json", action="store_true")
     fa.set_defaults(func=cmd_faults)
+
+    from circumnav_jax.cli import commands_data
+
+    commands_data.add_parsers(sub)  # import-flight, log export
     return p
 
 
