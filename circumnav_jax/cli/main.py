@@ -29,6 +29,7 @@ __all__ = ["main", "classify_error"]
 EXTRAS = {
     "filterpy": "bench", "distributed": "dist", "dask": "dist", "serial": "px4", "pymavlink": "px4",
     "pyulog": "ulog", "nbclient": "notebooks", "nbformat": "notebooks", "ipykernel": "notebooks",
+    "pyarrow": "logs",
 }
 """The optional extra (``pip install "circumnav-jax[EXTRA]"``) that provides each optional module."""
 

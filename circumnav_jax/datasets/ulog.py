@@ -44,7 +44,8 @@ stays NaN, and the valid flags are returned for the caller to use.
 Errors: a missing file raises FileNotFoundError; a file that is not a ULog, a log without
 the topics (or without the instance) or without one of the fields, and a topic with fewer
 than 2 samples raise :class:`UlogDataError` (a ValueError) naming the file and what is
-missing. pyulog is imported when needed (``pip install pyulog``), so the rest of the package
+missing. pyulog (the optional extra ``ulog``) is imported when needed (without it: a
+ModuleNotFoundError naming pyulog), so the rest of the package
 works without it.
 """
 
@@ -183,8 +184,9 @@ def _import_pyulog():
     try:
         from pyulog import ULog
         from pyulog.exceptions import ULogException
-    except ImportError as e:  # pragma: no cover - depends on the environment
-        raise ImportError("reading PX4 ULog files needs pyulog: pip install pyulog") from e
+    except ImportError as e:  # the optional extra [ulog]; ModuleNotFoundError naming it, for the CLI's hint
+        raise ModuleNotFoundError('reading PX4 ULog files needs pyulog: pip install "circumnav-jax[ulog]"',
+                                  name="pyulog") from e
     return ULog, ULogException
 
 
