@@ -1,12 +1,14 @@
 """Sweep study: relative-localization bias vs the tanh rate a and the VIO noise (issue 5).
 
-Run `python studies/sweep_bias.py [OUT_DIR] [TRIALS]`; re-running resumes the sweep store.
-Add `--dask-local N` to run the blocks on a local Dask cluster of N workers.
+Edit the configuration below and run `python studies/sweep_bias.py`; it is the same as
+`circumnav sweep-study sweep-bias --seed 0 --out results/sweep-bias` (re-running
+resumes the sweep store; options pass through: `--trials M`, `--quick`, `--dask-local N`, `--json`).
 """
 
 import sys
 
-if __name__ == "__main__":
-    from circumnav_jax.studies.sweep_script import main
+from circumnav_jax.cli.main import main
 
-    sys.exit(main("sweep_bias", 100, sys.argv[1:]))
+if __name__ == "__main__":
+    sys.exit(main(["sweep-study", "sweep-bias", "--seed", "0", "--out", "results/sweep-bias",
+                   *sys.argv[1:]]))

@@ -150,7 +150,14 @@ def cmd_reproduce(args) -> int:
         results[name] = _study(name, trials, args.seed, sub, quick=args.quick, float32=args.float32, quiet=args.json)
         if not args.json:
             _print_human(name, results[name], sub)
+    sweeps = {}
+    if args.sweeps:  # the sweep studies (circumnav sweep-study), into OUT/sweep-bias etc.
+        from circumnav_jax.cli.commands_sweeps import reproduce_sweeps
+
+        sweeps = reproduce_sweeps(out, args.quick, args.seed, args.float32, quiet=args.json)
     summary = {"studies": results, "quick": bool(args.quick), "seconds": time.perf_counter() - t0}
+    if args.sweeps:
+        summary["sweeps"] = sweeps
     with open(os.path.join(out, "results.json"), "w") as f:
         json.dump(summary, f, indent=2, default=float)
     with open(os.path.join(out, "report.md"), "w") as f:
@@ -158,6 +165,9 @@ def cmd_reproduce(args) -> int:
         for name in STUDIES:
             f.write(f"- [{name}]({name}/report.md): {results[name]['trials']} trials, "
                     f"{results[name]['seconds']:.1f} s\n")
+        for name, s in sweeps.items():
+            f.write(f"- [{name}]({name}/report.md): sweep study, {s['trials']} trials per grid point, "
+                    f"{s['seconds']:.1f} s\n")
     if args.json:
         _print_json(summary)
     else:

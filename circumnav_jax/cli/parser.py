@@ -8,7 +8,8 @@
   circumnav sweep relative-localization --param a=0.01:0.5:20 --param vio_sigma=0.005,0.01 --trials M --out STORE [--json]
   circumnav sweep dkf-occlusion --param epsilon=0.1,0.5,0.9 --param occlusion_fraction=0.1:0.3:5 --trials M --out STORE
   circumnav sweep circumnavigation --param kp=0.5,1.5 --param kv=0.5,1.5 --trials M --out STORE [--steps T]
-  circumnav reproduce [--quick] [--out DIR] [--json]
+  circumnav sweep-study sweep-bias|sweep-dkf|sweep-formation [--out DIR] [--trials M] [--quick] [--json]
+  circumnav reproduce [--quick] [--sweeps] [--out DIR] [--json]
   circumnav bench [--json] [--trials N] [--steps T] [--closed-loop-trials M] [--scaling 100,1000,...|none]
 
 Entry-point set-up (never done on import of the library): float64 is enabled unless
@@ -89,6 +90,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     r = sub.add_parser("reproduce", help="run every study and write the reproduction report")
     r.add_argument("--quick", action="store_true", help="small trial counts (about a minute)")
+    r.add_argument("--sweeps", action="store_true",
+                   help="also run the sweep studies (circumnav sweep-study; quick sizes with --quick) into OUT/NAME")
     r.add_argument("--out", default="results")
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--json", action="store_true")
@@ -209,9 +212,10 @@ def build_parser() -> argparse.ArgumentParser:
     fa.add_argument("--json", action="store_true")
     fa.set_defaults(func=cmd_faults)
 
-    from circumnav_jax.cli import commands_data
+    from circumnav_jax.cli import commands_data, commands_sweeps
 
     commands_data.add_parsers(sub)  # import-flight, log export
+    commands_sweeps.add_parsers(sub)  # sweep-study
     return p
 
 

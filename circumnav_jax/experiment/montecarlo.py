@@ -20,7 +20,52 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["trial_keys", "run_trials", "compile_trials", "CompiledTrials", "default_chunk_size"]
+__all__ = ["trial_keys", "run_trials", "compile_trials", "CompiledTrials", "default_chunk_size", "show_progress",
+           "in_jupyter_kernel", "progress_bar", "step_bar"]
+
+
+# ---- progress (shared by the Monte-Carlo runs, the sweeps and SITL) --------------------------
+
+def in_jupyter_kernel() -> bool:
+    """True inside a running IPython/Jupyter kernel (ipykernel loaded and its shell active)."""
+    if "ipykernel" not in sys.modules or "IPython" not in sys.modules:
+        return False
+    try:
+        shell = sys.modules["IPython"].get_ipython()
+    except Exception:  # noqa: BLE001 - an odd IPython: no kernel
+        return False
+    return shell is not None and getattr(shell, "kernel", None) is not None
+
+
+def show_progress(progress: bool | None) -> bool:
+    """Whether to show a progress bar: ``progress`` when given; for None, when stderr is a
+    terminal or the code runs inside a Jupyter kernel."""
+    if progress is not None:
+        return bool(progress)
+    isatty = getattr(sys.stderr, "isatty", None)
+    try:
+        tty = bool(isatty()) if isatty is not None else False
+    except ValueError:  # a closed stream
+        tty = False
+    return tty or in_jupyter_kernel()
+
+
+def progress_bar(total: int, desc: str, unit: str, compiling: bool = True):
+    """A ``tqdm.auto`` bar on stderr (a widget in Jupyter when ipywidgets is installed, text
+    otherwise); with ``compiling`` it shows the status "compiling" until :func:`step_bar`
+    first advances it (the first chunk or block compiles the function)."""
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, postfix="compiling" if compiling else None)
+
+
+def step_bar(bar, n: int = 1) -> None:
+    """Advance ``bar`` (None: nothing) by n, clearing the "compiling" status at the first step."""
+    if bar is None:
+        return
+    if bar.n == 0 and bar.postfix:
+        bar.set_postfix_str("", refresh=False)
+    bar.update(n)
 
 
 class CompiledTrials(NamedTuple):
@@ -85,7 +130,9 @@ def run_trials(
         so changing their values does not recompile.
       chunk_size: trials per compiled call (default: up to 2048, a multiple of the device count).
       devices: devices to shard each chunk over (default: all visible devices).
-      progress: show a tqdm bar over chunks (default: only when stderr is a terminal).
+      progress: show a progress bar over chunks (``tqdm.auto``: a terminal or Jupyter; also for
+        a single chunk, with the status "compiling" until the first chunk returns); None (the
+        default): when stderr is a terminal or inside a Jupyter kernel (:func:`show_progress`).
       compiled: the result of :func:`compile_trials` for this trial_fn (its chunk size wins).
     Returns:
       The pytree of trial_fn's outputs as numpy arrays with a leading axis of size n_trials.
@@ -101,17 +148,16 @@ def run_trials(
             raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
         fn = compile_trials(trial_fn, len(args), chunk, devices).fn
     starts = list(range(0, n_trials, chunk))
-    if progress is None:
-        progress = sys.stderr.isatty()
-    it = starts
-    if progress and len(starts) > 1:
-        from tqdm import tqdm
-
-        it = tqdm(starts, desc=desc, unit="chunk", file=sys.stderr)
+    bar = progress_bar(len(starts), desc, "chunk") if show_progress(progress) else None
     outs = []
-    for s in it:
-        keys = trial_keys(key, s, chunk)
-        res = jax.device_get(fn(keys, *args))
-        n_keep = min(chunk, n_trials - s)
-        outs.append(jax.tree_util.tree_map(lambda a: np.asarray(a)[:n_keep], res))
+    try:
+        for s in starts:
+            keys = trial_keys(key, s, chunk)
+            res = jax.device_get(fn(keys, *args))
+            n_keep = min(chunk, n_trials - s)
+            outs.append(jax.tree_util.tree_map(lambda a: np.asarray(a)[:n_keep], res))
+            step_bar(bar)
+    finally:
+        if bar is not None:
+            bar.close()
     return jax.tree_util.tree_map(lambda *a: np.concatenate(a, axis=0), *outs)

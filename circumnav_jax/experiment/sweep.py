@@ -20,7 +20,13 @@ studies (``circumnav_jax.studies.<study>.sweep``) and are looked up by name in
 * The store is a Zarr group written by xarray: one variable per metric with dimensions
   (swept parameters..., trial, method) (per-trial diagnostics without ``method``), a ``done``
   mask per block, and attributes recording the study, grid, seed, trials, scenario, package
-  version and git commit. Re-running the same sweep skips finished blocks (an interrupted run
+  version and git commit; every variable and coordinate carries ``units`` and ``long_name``
+  attributes (the metrics' from the adapter's ``variables``, the swept parameters' from their
+  :class:`~circumnav_jax.experiment.sweep_grid.SweepParameter`, ``trial``/``method``/``done``
+  from :data:`ENGINE_VARIABLES`), and the metadata is consolidated (``.zmetadata``, written
+  when the store is made and again at the end of every run, so
+  ``xr.open_zarr(store, consolidated=True)`` sees every variable; the block writes change no
+  metadata). Re-running the same sweep skips finished blocks (an interrupted run
   loses at most the block in flight) and gives identical numbers; a different sweep in the
   same store is refused. Crash safety: the store is created beside its path and renamed into
   place, a block's ``done`` marker is written after its data, and the store writes each chunk
@@ -37,7 +43,6 @@ import hashlib
 import json
 import os
 import shutil
-import sys
 import time
 from typing import Callable, NamedTuple
 
@@ -65,7 +70,15 @@ from circumnav_jax.experiment.sweep_grid import (  # noqa: F401  (re-exported: t
 from circumnav_jax.numerics.provenance import git_commit
 
 __all__ = ["PARAMETERS", "SweepParameter", "SweepStudy", "parameters", "describe", "parse_param", "set_param",
-           "set_value", "base_args", "default_scenario", "SweepSpec", "run_sweep", "open_sweep", "compute_block"]
+           "set_value", "base_args", "default_scenario", "SweepSpec", "run_sweep", "open_sweep", "compute_block",
+           "ENGINE_VARIABLES", "variable_attrs"]
+
+ENGINE_VARIABLES = {
+    "trial": ("1", "trial index t (its key: fold_in(PRNGKey(seed), t))"),
+    "method": ("", "method (estimator) compared on the same trials"),
+    "done": ("1", "block finished (true once its data are written)"),
+}
+"""Units and long name of the store's own variables (the metrics' and the parameters' come from the study)."""
 
 
 class SweepSpec(NamedTuple):
@@ -157,10 +170,43 @@ def _dask_block(spec, study, scenario, params, g, t, x64: bool, args=None):
 
 
 def open_sweep(path: str):
-    """The store as an xarray Dataset (lazy)."""
+    """The store as an xarray Dataset (lazy), read through its consolidated metadata (a store
+    written before consolidation, not yet re-run, is read without)."""
     import xarray as xr
 
-    return xr.open_zarr(path, consolidated=False)
+    consolidated = not os.path.isdir(path) or os.path.exists(os.path.join(path, ".zmetadata"))
+    return xr.open_zarr(path, consolidated=consolidated)
+
+
+def variable_attrs(study: SweepStudy, names, scenario=None) -> dict:
+    """{variable: {"units", "long_name"}} of a store of ``study`` sweeping ``names``: the
+    swept parameters, the study's metrics (at ``scenario``, default the study's), and
+    :data:`ENGINE_VARIABLES`; a parameter or metric without them is refused."""
+    _, _, metric_names, trial_metrics = study.metrics(scenario or study.scenario())
+    out = {}
+    for n in names:
+        p = study.parameter(n)
+        if p.units is None:
+            raise ValueError(f"sweep parameter {n!r} of study {study.name!r} has no units (SweepParameter.units)")
+        out[n] = (p.units, p.long_name or p.doc)
+    for m in tuple(metric_names) + tuple(trial_metrics):
+        if m not in study.variables:
+            raise ValueError(f"metric {m!r} of study {study.name!r} has no units and long name (SweepStudy.variables)")
+        out[m] = study.variables[m]
+    out.update(ENGINE_VARIABLES)
+    return {k: {"units": u, "long_name": ln} for k, (u, ln) in out.items()}
+
+
+def _finish_store(store: str, attrs: dict) -> None:
+    """Give every variable its units and long name where missing (a store from before they
+    were written) and consolidate the metadata (zarr writes each file atomically)."""
+    import zarr
+
+    group = zarr.open_group(store, mode="r+", zarr_format=2)
+    for name, a in attrs.items():
+        if name in group and any(group[name].attrs.get(k) != v for k, v in a.items()):
+            group[name].attrs.update(a)
+    zarr.consolidate_metadata(store, zarr_format=2)
 
 
 def _check_study(spec: SweepSpec, study: SweepStudy) -> None:
@@ -179,6 +225,8 @@ def run_sweep(spec: SweepSpec, store: str, study: SweepStudy, scenario=None, par
       ``circumnav_jax.studies.registry.SWEEP_STUDIES[name]``);
     scenario: default :func:`default_scenario` of the study; params: default Params;
     args: the study's trial arguments (default :func:`base_args` of scenario and params).
+    progress: a progress bar over the blocks (``tqdm.auto``; the status "compiling" until the
+      first block returns); None: when stderr is a terminal or inside a Jupyter kernel.
     max_blocks: stop after computing this many blocks (used to test interruption).
     scheduler: None (this process), a ``distributed.Client`` or a scheduler address
       ("tcp://HOST:PORT"): blocks become Dask tasks, this process writes the store.
@@ -210,6 +258,7 @@ def run_sweep(spec: SweepSpec, store: str, study: SweepStudy, scenario=None, par
     n_gblocks = -(-shape[0] // rows)
     n_tblocks = -(-spec.trials // tchunk)
     fp = _fingerprint(spec, st, scenario, args)
+    attrs = variable_attrs(st, names, scenario)
 
     dims = tuple(names) + ("trial", "method")
     tdims = tuple(names) + ("trial",)
@@ -220,12 +269,13 @@ def run_sweep(spec: SweepSpec, store: str, study: SweepStudy, scenario=None, par
                              "choose another --out")
         done = np.asarray(ds0["done"].values, bool)
     else:
-        coords = {n: np.asarray(spec.grid[n], float) for n in names}
-        coords.update(trial=np.arange(spec.trials), method=list(methods))
+        coords = {n: (n, np.asarray(spec.grid[n], float), attrs[n]) for n in names}
+        coords.update(trial=("trial", np.arange(spec.trials), attrs["trial"]),
+                      method=("method", list(methods), attrs["method"]))
         full = shape + (spec.trials, len(methods))
-        data = {m: (dims, np.full(full, np.nan)) for m in metric_names}
-        data.update({m: (tdims, np.full(full[:-1], np.nan)) for m in trial_metrics})
-        data["done"] = (("grid_block", "trial_block"), np.zeros((n_gblocks, n_tblocks), bool))
+        data = {m: (dims, np.full(full, np.nan), attrs[m]) for m in metric_names}
+        data.update({m: (tdims, np.full(full[:-1], np.nan), attrs[m]) for m in trial_metrics})
+        data["done"] = (("grid_block", "trial_block"), np.zeros((n_gblocks, n_tblocks), bool), attrs["done"])
         defaults = {n: float(np.asarray(st.parameters[n].get(args)).reshape(-1)[0]) for n in names}
         ds0 = xr.Dataset(data, coords=coords, attrs={
             "study": spec.study, "fingerprint": fp, "seed": spec.seed, "trials": spec.trials,
@@ -242,7 +292,7 @@ def run_sweep(spec: SweepSpec, store: str, study: SweepStudy, scenario=None, par
         tmp = os.fspath(store).rstrip("/") + ".partial"
         if os.path.exists(tmp):
             shutil.rmtree(tmp)
-        ds0.to_zarr(tmp, mode="w", encoding=enc, consolidated=False, zarr_format=2)
+        ds0.to_zarr(tmp, mode="w", encoding=enc, consolidated=True, zarr_format=2)
         os.replace(tmp, store)
         done = np.zeros((n_gblocks, n_tblocks), bool)
 
@@ -250,13 +300,9 @@ def run_sweep(spec: SweepSpec, store: str, study: SweepStudy, scenario=None, par
     if max_blocks is not None:
         todo = todo[:max_blocks]
     skipped = int(done.sum())
-    bar = None
-    if progress is None:
-        progress = sys.stderr.isatty()
-    if progress and todo:
-        from tqdm import tqdm
+    from circumnav_jax.experiment.montecarlo import progress_bar, show_progress, step_bar
 
-        bar = tqdm(total=len(todo), desc=f"sweep {spec.study}", unit="block", file=sys.stderr)
+    bar = progress_bar(len(todo), f"sweep {spec.study}", "block") if show_progress(progress) and todo else None
     x64 = np.asarray(params.filt.q).dtype == np.float64
 
     def write(g, t, values):
@@ -272,32 +318,34 @@ def run_sweep(spec: SweepSpec, store: str, study: SweepStudy, scenario=None, par
             zarr_format=2)
         if on_block is not None:
             on_block(g, t)
-        if bar is not None:
-            bar.update(1)
+        step_bar(bar)
 
     computed = 0
-    if scheduler is None:
-        for g, t in todo:
-            write(g, t, compute_block(spec, st, scenario, params, g, t, args))
-            computed += 1
-    else:
-        # chunks become Dask tasks; results come back to this process, the only writer
-        from distributed import Client, as_completed
-
-        client = scheduler if isinstance(scheduler, Client) else Client(scheduler)
-        try:
-            futures = {client.submit(_dask_block, spec, st, scenario, params, g, t, x64, args, pure=False): (g, t)
-                       for g, t in todo}
-            for fut in as_completed(futures):
-                g, t = futures[fut]
-                write(g, t, fut.result())
+    try:
+        if scheduler is None:
+            for g, t in todo:
+                write(g, t, compute_block(spec, st, scenario, params, g, t, args))
                 computed += 1
-        finally:
-            if client is not scheduler:
-                client.close()
-    if bar is not None:
-        bar.close()
-    ds = xr.open_zarr(store, consolidated=False)
+        else:
+            # chunks become Dask tasks; results come back to this process, the only writer
+            from distributed import Client, as_completed
+
+            client = scheduler if isinstance(scheduler, Client) else Client(scheduler)
+            try:
+                futures = {client.submit(_dask_block, spec, st, scenario, params, g, t, x64, args, pure=False): (g, t)
+                           for g, t in todo}
+                for fut in as_completed(futures):
+                    g, t = futures[fut]
+                    write(g, t, fut.result())
+                    computed += 1
+            finally:
+                if client is not scheduler:
+                    client.close()
+    finally:
+        if bar is not None:
+            bar.close()
+    _finish_store(store, attrs)
+    ds = xr.open_zarr(store, consolidated=True)
     done = np.asarray(ds["done"].values, bool)
     return {"store": store, "study": spec.study, "dims": {n: len(spec.grid[n]) for n in names},
             "trials": spec.trials, "blocks": int(done.size), "blocks_done": int(done.sum()),

@@ -43,7 +43,10 @@ LOOP_PARAMS = ("a", "p0", "uwb_sigma", "uwb_outlier_prob", "vio_sigma", "vio_bia
 class SweepParameter(NamedTuple):
     """A sweepable scalar: ``get(args)`` its value, ``set(args, v)`` args with it replaced (args
     may carry a leading grid axis, then v has it too); bounds checked on the grid values
-    (Params fields are also checked by :func:`~circumnav_jax.sim.scenario.validate`)."""
+    (Params fields are also checked by :func:`~circumnav_jax.sim.scenario.validate`).
+
+    units, long_name: the attributes of its coordinate in a sweep store (units "1" for a
+    dimensionless number; a store is not written for a parameter without units)."""
 
     get: Callable
     set: Callable
@@ -52,6 +55,8 @@ class SweepParameter(NamedTuple):
     hi: float | None = None
     lo_open: bool = False
     hi_open: bool = False
+    units: str | None = None
+    long_name: str | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,6 +69,8 @@ class SweepStudy:
     parameters: {name: SweepParameter}; scenario(): the default Scenario; base(scenario,
     params): the trial's array arguments; metrics(scenario): (trial_fn(key, args) -> {metric:
     (n_methods,) or ()}, methods, metric names with a method axis, per-trial metric names);
+    variables: {metric: (units, long_name)}, the attributes of each metric's variable in the
+    store (every metric needs one);
     params_of(args) -> Params (for validate); batched: trial_fn takes the block's keys (C,)
     itself (trials as the loop's fast axis); digest_args: the store's fingerprint includes a
     digest of the base arguments (False only where earlier stores had none).
@@ -75,6 +82,7 @@ class SweepStudy:
     base: Callable = dataclasses.field(compare=False)
     metrics: Callable = dataclasses.field(compare=False)
     params_of: Callable = dataclasses.field(compare=False)
+    variables: dict = dataclasses.field(default_factory=dict, compare=False)
     batched: bool = dataclasses.field(default=False, compare=False)
     digest_args: bool = dataclasses.field(default=True, compare=False)
 
@@ -93,13 +101,14 @@ def set_param(params, name: str, value):
     return params._replace(**{group: sub._replace(**{field: value})})
 
 
-def field_parameter(path: tuple, doc: str, **bounds) -> SweepParameter:
-    """The scalar field at ``path`` in the trial's arguments, e.g. ("cl", "control", "kp")."""
+def field_parameter(path: tuple, doc: str, **fields) -> SweepParameter:
+    """The scalar field at ``path`` in the trial's arguments, e.g. ("cl", "control", "kp");
+    ``fields``: the bounds, ``units`` and ``long_name`` of :class:`SweepParameter`."""
     get, put = field_path(path)
-    return SweepParameter(get, put, doc, **bounds)
+    return SweepParameter(get, put, doc, **fields)
 
 
-def element_parameter(path: tuple, index, doc: str, **bounds) -> SweepParameter:
+def element_parameter(path: tuple, index, doc: str, **fields) -> SweepParameter:
     """Element(s) ``index`` of the last axis of an array field (every element set to v)."""
     get_arr, put = field_path(path)
 
@@ -112,24 +121,37 @@ def element_parameter(path: tuple, index, doc: str, **bounds) -> SweepParameter:
         arr[..., index] = v[..., None] if np.ndim(arr[..., index]) > np.ndim(v) else v
         return put(a, arr)
 
-    return SweepParameter(get, set_, doc, **bounds)
+    return SweepParameter(get, set_, doc, **fields)
 
 
-_PARAM_DOCS = {
-    "a": "modified KF tanh(a k) rate", "p0": "relative filters' initial covariance p0 * I",
-    "rls_lambda": "RLS forgetting factor", "uwb_sigma": "raw UWB range noise (m)",
-    "uwb_outlier_prob": "raw UWB outlier probability", "vio_sigma": "VIO displacement noise (m per axis and step)",
-    "vio_bias": "VIO velocity bias std (m/s)", "accel_sigma": "quadrotor acceleration disturbance (m/s^2)",
-    "uwb_bias_sigma": "time-correlated UWB range error std (m)", "sigma_star_uwb": "Algorithm 1 sigma*_uwb (m)",
-    "beta": "Algorithm 1 EWM weight", "radius": "reference circle radius (m)", "period": "reference circle period (s)",
+_PARAM_INFO = {
+    "a": ("modified KF tanh(a k) rate", "1", "tanh rate a of the modified KF"),
+    "p0": ("relative filters' initial covariance p0 * I", "m^2", "initial covariance p0 of the relative filters "
+           "(P_0 = p0 I; m^2 on the position, m^2/s^2 on the velocity entries)"),
+    "rls_lambda": ("RLS forgetting factor", "1", "RLS forgetting factor lambda"),
+    "uwb_sigma": ("raw UWB range noise (m)", "m", "raw UWB range noise std"),
+    "uwb_outlier_prob": ("raw UWB outlier probability", "1", "raw UWB outlier probability"),
+    "vio_sigma": ("VIO displacement noise (m per axis and step)", "m", "VIO displacement noise std per axis and step"),
+    "vio_bias": ("VIO velocity bias std (m/s)", "m/s", "VIO velocity bias std"),
+    "accel_sigma": ("quadrotor acceleration disturbance (m/s^2)", "m/s^2", "quadrotor acceleration disturbance std"),
+    "uwb_bias_sigma": ("time-correlated UWB range error std (m)", "m", "time-correlated UWB range error std"),
+    "sigma_star_uwb": ("Algorithm 1 sigma*_uwb (m)", "m", "Algorithm 1 range noise sigma*_uwb"),
+    "beta": ("Algorithm 1 EWM weight", "1", "Algorithm 1 EWM weight beta"),
+    "radius": ("reference circle radius (m)", "m", "reference circle radius"),
+    "period": ("reference circle period (s)", "s", "reference circle period"),
 }
+"""Of each :data:`PARAMETERS` name: (description, units, long name)."""
 
 
 def params_parameters(names, prefix: tuple) -> dict:
     """{name: SweepParameter} of the Params names ``names``, the Params at field path ``prefix``
     of the trial's arguments (() when the arguments are the Params)."""
-    return {n: field_parameter(prefix + PARAMETERS[n], "Params." + ".".join(PARAMETERS[n]) + ": " + _PARAM_DOCS[n])
-            for n in names}
+    out = {}
+    for n in names:
+        doc, units, long_name = _PARAM_INFO[n]
+        out[n] = field_parameter(prefix + PARAMETERS[n], "Params." + ".".join(PARAMETERS[n]) + ": " + doc,
+                                 units=units, long_name=long_name)
+    return out
 
 
 # ---- what the engine asks of a study ----------------------------------------------------------

@@ -101,7 +101,7 @@ def _readline(proc, timeout):
 
 def run_sitl(n_agents: int = 3, duration_s: float = 60.0, *, fail_slot: int | None = 2, fail_at_s: float | None = None,
              seed: int = 0, out_dir: str = "sitl_out", tuned_path: str | None = None, settle_s: float = 15.0,
-             progress: bool = False, startup_timeout_s: float = 300.0, test_faults: dict | None = None,
+             progress: bool | None = None, startup_timeout_s: float = 300.0, test_faults: dict | None = None,
              freeze: dict | None = None, failsafe: dict | None = None, forge_at_s: float | None = None,
              autopilot: str = "test", px4_path: str | None = None, failure: str | None = None,
              vehicle: dict | None = None, preflight_s: float = 10.0, linger_s: float = 6.0) -> dict:
@@ -119,7 +119,8 @@ def run_sitl(n_agents: int = 3, duration_s: float = 60.0, *, fail_slot: int | No
     or "runtime" (only the agent's runtime is killed and the autopilot's failsafe flies on;
     the only one with PX4, and its default). ``vehicle``: extra test-vehicle settings.
     ``linger_s``: the world serves the vehicles that long after the end (the hand-over to Hold,
-    a failsafe landing's disarm), without truth rows."""
+    a failsafe landing's disarm), without truth rows. ``progress``: a bar over the flight's
+    seconds (``tqdm.auto``); None: when stderr is a terminal or inside a Jupyter kernel."""
     from circumnav_jax.agent.export import export_agent
     from circumnav_jax.sim.closed_loop import default_closed_loop_params
     from circumnav_jax.sim.scenario import default_params
@@ -221,10 +222,9 @@ def run_sitl(n_agents: int = 3, duration_s: float = 60.0, *, fail_slot: int | No
         for p in procs + [world]:
             p.stdin.write(f"START {t0!r}\n")
             p.stdin.flush()
-        bar = None
-        if progress:
-            from tqdm import tqdm
-            bar = tqdm(total=int(duration_s), unit="s", desc="sitl")
+        from circumnav_jax.experiment.montecarlo import progress_bar, show_progress
+
+        bar = progress_bar(int(duration_s), "sitl", "s", compiling=False) if show_progress(progress) else None
         killed = forged = False
         frozen = {i: 0 for i in (freeze or {})}  # 0 running, 1 stopped, 2 resumed
         while time.time() < t0 + duration_s:

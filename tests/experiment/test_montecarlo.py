@@ -128,3 +128,53 @@ def test_run_filter_batch_equals_vmapped_run_filter(name):
     np.testing.assert_allclose(np.swapaxes(sb.P, 0, 1), sa.P, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(ib.nis.T, ia.nis, rtol=1e-12, atol=1e-12)
     assert np.array_equal(ib.status.T, ia.status)
+
+
+def _tiny(key, scale):
+    return {"x": scale * jax.random.normal(key)}
+
+
+def test_progress_bar_shows_compiling_and_the_count_also_for_a_single_chunk(capsys):
+    """progress=True: a bar even for one chunk, with the status "compiling" until the first
+    chunk returns and the final count; progress=False and the default (stderr captured, no
+    Jupyter kernel): no bar."""
+    out = run_trials(_tiny, jax.random.PRNGKey(0), 3, np.float64(2.0), chunk_size=3, progress=True, desc="tiny")
+    err = capsys.readouterr().err
+    assert out["x"].shape == (3,)
+    assert "tiny" in err and "compiling" in err and "1/1" in err
+    assert "compiling" not in err.rstrip().split("\r")[-1]  # cleared once the chunk returned
+    run_trials(_tiny, jax.random.PRNGKey(0), 4, np.float64(2.0), chunk_size=2, progress=True, desc="tiny")
+    assert "2/2" in capsys.readouterr().err
+    run_trials(_tiny, jax.random.PRNGKey(0), 3, np.float64(2.0), chunk_size=3, progress=False)
+    run_trials(_tiny, jax.random.PRNGKey(0), 3, np.float64(2.0), chunk_size=3)
+    assert capsys.readouterr().err == ""
+
+
+def test_progress_default_follows_the_terminal_and_jupyter(monkeypatch):
+    import sys
+    import types
+
+    from circumnav_jax.experiment.montecarlo import in_jupyter_kernel, show_progress
+
+    class Stream:
+        def __init__(self, tty):
+            self.tty = tty
+
+        def isatty(self):
+            return self.tty
+
+        def write(self, s):
+            return len(s)
+
+    assert show_progress(True) and not show_progress(False)
+    monkeypatch.delitem(sys.modules, "ipykernel", raising=False)
+    monkeypatch.setattr(sys, "stderr", Stream(True))
+    assert show_progress(None)
+    monkeypatch.setattr(sys, "stderr", Stream(False))
+    assert not show_progress(None) and not in_jupyter_kernel()
+    shell = types.SimpleNamespace(kernel=object())  # what get_ipython() returns inside a kernel
+    monkeypatch.setitem(sys.modules, "ipykernel", types.ModuleType("ipykernel"))
+    monkeypatch.setitem(sys.modules, "IPython", types.SimpleNamespace(get_ipython=lambda: shell))
+    assert in_jupyter_kernel() and show_progress(None)
+    monkeypatch.setitem(sys.modules, "IPython", types.SimpleNamespace(get_ipython=lambda: None))  # IPython, no kernel
+    assert not in_jupyter_kernel() and not show_progress(None)

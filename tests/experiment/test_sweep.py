@@ -122,3 +122,93 @@ def test_sweep_bias_study_writes_figures_and_table(tmp_path):
     kf = np.asarray(s["rmse_steady"]["kf"])
     np.testing.assert_array_equal(kf[0], kf[1])
     assert not np.array_equal(np.asarray(s["rmse_steady"]["modified_kf"])[0], np.asarray(s["rmse_steady"]["modified_kf"])[1])
+
+
+def _check_store_metadata(path, study):
+    """The store's metadata is consolidated and complete, and every variable and coordinate
+    has units and a long name."""
+    import json
+    import os
+
+    import xarray as xr
+
+    meta = json.load(open(os.path.join(path, ".zmetadata")))["metadata"]
+    plain = xr.open_zarr(path, consolidated=False)
+    cons = xr.open_zarr(path, consolidated=True)
+    assert set(cons.variables) == set(plain.variables)
+    for name, v in plain.variables.items():
+        assert f"{name}/.zarray" in meta and f"{name}/.zattrs" in meta
+        assert cons[name].attrs == v.attrs  # the consolidated copy is current
+        assert isinstance(v.attrs.get("units"), str) and v.attrs.get("long_name"), (study.name, name, v.attrs)
+    for n in json.loads(plain.attrs["grid"]):
+        assert plain[n].attrs["units"] == study.parameters[n].units
+    for m in study.variables:
+        if m in plain:
+            assert (plain[m].attrs["units"], plain[m].attrs["long_name"]) == study.variables[m]
+            assert plain[m].dtype == np.float64  # units such as "s" are not decoded as times
+    return plain
+
+
+def test_stores_are_consolidated_with_units_and_long_names(full_and_resumed, tmp_path):
+    import os
+    import shutil
+
+    d, *_ = full_and_resumed
+    for store in ("full.zarr", "resumed.zarr"):  # made in one run; interrupted and resumed
+        ds = _check_store_metadata(str(d / store), RL)
+    assert ds["mse_steady"].attrs == {"units": "m^2",
+                                      "long_name": "steady-state mean squared error of the relative position"}
+    assert ds["a"].attrs["units"] == "1" and ds["vio_sigma"].attrs["units"] == "m"
+    # a store without consolidated metadata or attributes (an older one) gets both when re-run
+    old = tmp_path / "old.zarr"
+    shutil.copytree(d / "full.zarr", old)
+    os.remove(old / ".zmetadata")
+    with open(old / "mse_steady" / ".zattrs", "w") as f:
+        f.write('{"_ARRAY_DIMENSIONS": ["a", "vio_sigma", "trial", "method"]}')
+    assert "units" not in sweep.open_sweep(str(old))["mse_steady"].attrs  # read without consolidation
+    spec = full_and_resumed[1]
+    r = sweep.run_sweep(spec, str(old), study=RL, scenario=SC, progress=False)
+    assert r["blocks_computed_now"] == 0 and r["blocks_skipped"] == 4
+    _check_store_metadata(str(old), RL)
+
+
+@pytest.mark.parametrize("name,grid,scenario", [
+    ("dkf-occlusion", {"epsilon": np.array([0.1, 0.9]), "occlusion_fraction": np.array([0.0, 0.3])},
+     Scenario(n_agents=2, n_steps=300, dt=0.1, burn_in_s=10.0, record_every=2)),
+    ("circumnavigation", {"kp": np.array([0.5, 1.5]), "fail_time": np.array([20.0, 60.0])},
+     Scenario(n_agents=3, n_steps=450, dt=0.1, burn_in_s=30.0, record_every=5)),
+])
+def test_every_adapter_writes_units_and_long_names(name, grid, scenario, tmp_path):
+    """The store of each adapter (made, nothing computed: max_blocks=0) has every variable's
+    units and long name, consolidated; every sweepable parameter and metric has them."""
+    study = SWEEP_STUDIES[name]
+    spec = sweep.SweepSpec(name, grid, trials=2, grid_rows=1, trial_chunk=2)
+    r = sweep.run_sweep(spec, str(tmp_path / "s.zarr"), study=study, scenario=scenario, progress=False, max_blocks=0)
+    assert r["blocks_done"] == 0
+    ds = _check_store_metadata(str(tmp_path / "s.zarr"), study)
+    _, _, metric_names, trial_metrics = study.metrics(scenario)
+    assert set(metric_names) | set(trial_metrics) <= set(ds.data_vars)
+
+
+def test_every_parameter_and_metric_of_every_study_has_units():
+    for study in SWEEP_STUDIES.values():
+        attrs = sweep.variable_attrs(study, sorted(study.parameters))
+        assert all(isinstance(a["units"], str) and a["long_name"] for a in attrs.values())
+        assert {"trial", "method", "done"} <= set(attrs)
+    assert attrs["epsilon"] == {"units": "1", "long_name": "consensus gain epsilon of the DKF"}  # circumnavigation
+    assert attrs["reform"]["units"] == "s" and attrs["kp"]["units"] == "1/s^2"
+    import dataclasses
+
+    bare = dataclasses.replace(RL, variables={})
+    with pytest.raises(ValueError, match="mse_steady.*no units"):
+        sweep.variable_attrs(bare, ["a"])
+
+
+def test_sweep_progress_shows_compiling_and_the_count(full_and_resumed, tmp_path, capsys):
+    d, spec, *_ = full_and_resumed  # same block shape: compiled already
+    r = sweep.run_sweep(spec, str(tmp_path / "p.zarr"), study=RL, scenario=SC, progress=True, max_blocks=1)
+    err = capsys.readouterr().err
+    assert r["blocks_computed_now"] == 1
+    assert "sweep relative-localization" in err and "compiling" in err and "1/1" in err
+    sweep.run_sweep(spec, str(tmp_path / "p.zarr"), study=RL, scenario=SC, progress=False)
+    assert capsys.readouterr().err == ""

@@ -36,7 +36,7 @@ from circumnav_jax.experiment.sweep_grid import (
 from circumnav_jax.studies.dkf_occlusion.per_trial import trial
 from circumnav_jax.studies.dkf_occlusion.setup import METHODS, default_scenario, dkf_params, variant_params
 
-__all__ = ["DkfOcclusionArgs", "METRICS", "SWEEP", "box_half_length_for_fraction", "occlusion_fraction"]
+__all__ = ["DkfOcclusionArgs", "METRICS", "SWEEP", "VARIABLES", "box_half_length_for_fraction", "occlusion_fraction"]
 
 
 class DkfOcclusionArgs(NamedTuple):
@@ -48,6 +48,14 @@ class DkfOcclusionArgs(NamedTuple):
 
 
 METRICS = ("mse_occluded", "mse_visible", "anees")
+
+VARIABLES = {
+    "mse_occluded": ("m^2", "mean squared error of the target estimate over the hidden steps after the burn-in"),
+    "mse_visible": ("m^2", "mean squared error of the target estimate over the visible steps after the burn-in"),
+    "anees": ("1", "average position NEES of the target estimate after the burn-in (2 if consistent)"),
+    "occluded_share": ("1", "hidden share of the quadrotor-steps after the burn-in"),
+}
+"""Units and long name of each metric's variable in the store."""
 
 
 def occlusion_fraction(boxes):
@@ -81,18 +89,23 @@ def _parameters() -> dict:
     p = params_parameters(LOOP_PARAMS, ("params",))
     p.update({
         "epsilon": field_parameter(("dkf", "epsilon"), "DKF consensus gain epsilon (default 0.5)", lo=0.0, hi=1.0,
-                                   lo_open=True, hi_open=True),
+                                   lo_open=True, hi_open=True, units="1",
+                                   long_name="consensus gain epsilon of the DKF"),
         "dkf_q_pos": element_parameter(("dkf", "q"), slice(0, 2), "position entries of the DKF's Q_i0 (default 1e-5)",
-                                       lo=0.0),
+                                       lo=0.0, units="m^2", long_name="position entries of the DKF's process noise "
+                                       "Q_i0 per step"),
         "dkf_q_vel": element_parameter(("dkf", "q"), slice(2, 4), "velocity entries of the DKF's Q_i0 (default dt^2 "
-                                       "(accel_sigma^2 + 0.05^2) = 4.25e-4)", lo=0.0),
+                                       "(accel_sigma^2 + 0.05^2) = 4.25e-4)", lo=0.0, units="m^2/s^2",
+                                       long_name="velocity entries of the DKF's process noise Q_i0 per step"),
         "occlusion_fraction": SweepParameter(_get_fraction, _set_fraction,
                                              "share of the circle hidden by the box, atan(hw / (d - hl)) / pi "
                                              "(the box's length across the line of sight is scaled; default 0.229)",
-                                             lo=0.0, hi=0.35),
-        "target_speed": field_parameter(("ol", "target", "speed"), "target walking speed (m/s; default 0.5)", lo=0.0),
+                                             lo=0.0, hi=0.35, units="1",
+                                             long_name="share of the circle hidden by the box, seen from the target"),
+        "target_speed": field_parameter(("ol", "target", "speed"), "target walking speed (m/s; default 0.5)", lo=0.0,
+                                        units="m/s", long_name="target walking speed"),
         "target_jitter": field_parameter(("ol", "target", "jitter"), "target acceleration jitter (m/s^2; default 0.05)",
-                                         lo=0.0),
+                                         lo=0.0, units="m/s^2", long_name="target acceleration jitter"),
     })
     return p
 
@@ -121,5 +134,6 @@ def _metrics(scenario):
     return fn, METHODS, METRICS, ("occluded_share",)
 
 
-SWEEP = SweepStudy("dkf-occlusion", _parameters(), default_scenario, _base, _metrics, _params_of)
+SWEEP = SweepStudy("dkf-occlusion", _parameters(), default_scenario, _base, _metrics, _params_of,
+                   variables=VARIABLES)
 """The dkf-occlusion sweep."""

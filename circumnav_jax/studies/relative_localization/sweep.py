@@ -15,9 +15,18 @@ from circumnav_jax.sim.scenario import Scenario
 from circumnav_jax.studies.relative_localization.per_trial import trial
 from circumnav_jax.studies.relative_localization.setup import METHODS
 
-__all__ = ["METRICS", "SWEEP"]
+__all__ = ["METRICS", "SWEEP", "VARIABLES"]
 
 METRICS = ("mse_steady", "radial_steady", "nees_steady", "nis_steady")
+
+VARIABLES = {
+    "mse_steady": ("m^2", "steady-state mean squared error of the relative position"),
+    "radial_steady": ("m", "steady-state mean radial error ||p_hat|| - ||p|| of the relative position "
+                           "(negative: inward)"),
+    "nees_steady": ("1", "steady-state mean NEES of the relative position (2 if consistent)"),
+    "nis_steady": ("1", "steady-state mean NIS over the updated steps"),
+}
+"""Units and long name of each metric's variable in the store."""
 
 
 def _scenario():
@@ -41,5 +50,5 @@ def _metrics(scenario):
 
 
 SWEEP = SweepStudy("relative-localization", params_parameters(PARAMETERS, ()), _scenario, _base, _metrics,
-                   _params_of, digest_args=False)
+                   _params_of, variables=VARIABLES, digest_args=False)
 """The relative-localization sweep (its stores' fingerprints carry no digest of the arguments, as before)."""
