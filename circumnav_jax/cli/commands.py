@@ -315,7 +315,7 @@ def cmd_sitl(args) -> int:
 
     try:
         r = run_sitl(args.agents, args.duration, fail_slot=fail, fail_at_s=args.fail_at, seed=args.seed,
-                     out_dir=args.out, tuned_path=args.tuned, progress=not args.json and sys.stderr.isatty(),
+                     out_dir=args.out, tuned_path=args.tuned, progress=False if args.json else None,
                      autopilot=args.autopilot, px4_path=args.px4)
     except Px4NotFound as e:
         print(f"circumnav: error: {e}", file=sys.stderr)

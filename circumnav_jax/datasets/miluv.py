@@ -123,14 +123,12 @@ def repository_root() -> Path:
 def resolve_data_dir(data_dir: str | os.PathLike | None = None) -> Path:
     """The data folder: ``data_dir`` if given, else $CIRCUMNAV_MILUV_DIR, else DEFAULT_DATA_DIR.
 
-    A relative path is taken relative to the repository root (not the working directory).
+    A relative path is taken relative to the working directory, as on any command line (the
+    default is absolute: the package's own copy).
     """
     if data_dir is None:
         data_dir = os.environ.get(DATA_DIR_ENV) or DEFAULT_DATA_DIR
-    p = Path(data_dir).expanduser()
-    if not p.is_absolute():
-        p = repository_root() / p
-    return p.resolve()
+    return Path(data_dir).expanduser().resolve()
 
 
 def pair_name(drone_i: str, drone_j: str) -> str:

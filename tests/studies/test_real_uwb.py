@@ -5,6 +5,7 @@ import json
 import math
 import os
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -79,12 +80,13 @@ def test_quaternion_convention_reproduces_gt_range(exp):
 
 
 def test_data_dir_resolution(tmp_path, monkeypatch):
-    monkeypatch.chdir(tmp_path)  # relative paths are from the repository root, not the working directory
+    monkeypatch.chdir(tmp_path)  # the default is the package's copy, wherever the command runs
     monkeypatch.delenv(miluv.DATA_DIR_ENV, raising=False)
-    assert miluv.resolve_data_dir() == (miluv.repository_root() / miluv.DEFAULT_DATA_DIR).resolve()
+    assert miluv.resolve_data_dir() == Path(miluv.DEFAULT_DATA_DIR).resolve()
     copy = _copy_data(tmp_path)
     monkeypatch.setenv(miluv.DATA_DIR_ENV, str(copy))
     assert miluv.resolve_data_dir() == copy.resolve()
+    assert miluv.resolve_data_dir(copy.name) == copy.resolve()  # a relative path: the working directory's
     assert len(miluv.load_experiment().pairs) == 3
 
 

@@ -234,5 +234,12 @@ def range_statistics(exp: miluv.Experiment, names, arrays: PairArrays, period: f
         clipped_planar=int(sum(rng_stats[n]["clipped_planar"] for n in names)),
         event_displacement_median_m=float(np.median(np.concatenate(disp_all))),
         event_displacement_max_m=float(np.max(np.concatenate(disp_all))),
-        first_displacement_over_2m_s=float(np.nanmin([rng_stats[n]["first_displacement_over_2m_s"] for n in names])))
+        first_displacement_over_2m_s=_nanmin([rng_stats[n]["first_displacement_over_2m_s"] for n in names]))
     return rng_stats, usable
+
+
+def _nanmin(values) -> float:
+    """The smallest finite value, NaN when there is none (no warning)."""
+    v = np.asarray(values, float)
+    v = v[np.isfinite(v)]
+    return float(v.min()) if v.size else float("nan")
