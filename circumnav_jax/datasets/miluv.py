@@ -290,7 +290,7 @@ def load_experiment(data_dir: str | os.PathLike | None = None, experiment: str =
 
     Args:
       data_dir: the MILUV folder (default: $CIRCUMNAV_MILUV_DIR or the packaged copy,
-        relative paths from the repository root).
+        a relative path is the working directory's).
       experiment: the experiment sub-folder.
     Returns:
       Experiment with the drone-to-drone events merged over both drones' files (an event is
