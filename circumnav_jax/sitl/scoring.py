@@ -10,8 +10,8 @@ import os
 
 import numpy as np
 
-__all__ = ["spacing_error_deg", "metric_series", "sitl_metrics", "plot_sitl", "failed_vehicle_summary",
-           "UNCONTROLLED_DESCENT_M_S"]
+__all__ = ["spacing_error_deg", "metric_series", "sitl_metrics", "plot_sitl", "sitl_figure",
+           "failed_vehicle_summary", "UNCONTROLLED_DESCENT_M_S"]
 
 UNCONTROLLED_DESCENT_M_S = 2.0  # faster than this downward is a fall (PX4 lands at MPC_LAND_SPEED = 0.7 m/s)
 
@@ -169,12 +169,18 @@ def failed_vehicle_summary(track: dict, fail_at_s: float) -> dict:
 
 
 def plot_sitl(truth, metrics: dict, path_png: str) -> str:
-    """Trajectories (ENU xy) with the target path, the occluders and the failure point; radius
-    error and spacing error against time with their bounds. Writes ``path_png`` (Agg)."""
-    import matplotlib
+    """Write :func:`sitl_figure` to ``path_png``; returns the path."""
+    fig = sitl_figure(truth, metrics)
+    os.makedirs(os.path.dirname(os.path.abspath(path_png)), exist_ok=True)
+    fig.savefig(path_png, dpi=110)
+    return path_png
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+
+def sitl_figure(truth, metrics: dict):
+    """A matplotlib Figure: trajectories (ENU xy) with the target path, the occluders and the failure
+    point; radius error and spacing error against time with their bounds."""
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Circle
 
     st = metrics.get("settings", {})
     rho = float(st.get("rho", _get(truth, "rho", 3.0)))
@@ -184,7 +190,7 @@ def plot_sitl(truth, metrics: dict, path_png: str) -> str:
     t, pos, alive = s["t"], np.asarray(truth["pos"], float), np.asarray(truth["alive"], bool)
     target = np.asarray(truth["target"], float)
     fail_at = metrics.get("fail_at_s")
-    fig = plt.figure(figsize=(13, 6.5))
+    fig = Figure(figsize=(13, 6.5))
     gs = fig.add_gridspec(2, 2, width_ratios=(1.25, 1))
     ax = fig.add_subplot(gs[:, 0])
     wp = _get(truth, "waypoints")
@@ -192,7 +198,7 @@ def plot_sitl(truth, metrics: dict, path_png: str) -> str:
         wp = np.asarray(wp)
         ax.plot(wp[:, 0], wp[:, 1], ":", color="0.6", lw=1, label="path")
     for c in np.asarray(_get(truth, "occluder_circles", np.zeros((0, 3)))).reshape(-1, 3):
-        ax.add_patch(plt.Circle((c[0], c[1]), c[2], color="0.75"))
+        ax.add_patch(Circle((c[0], c[1]), c[2], color="0.75"))
     ax.plot(target[:, 0], target[:, 1], "k-", lw=2, label="target")
     for i in range(pos.shape[1]):
         live = alive[:, i]
@@ -228,7 +234,4 @@ def plot_sitl(truth, metrics: dict, path_png: str) -> str:
         a.legend(fontsize=7, loc="upper right")
         a.grid(alpha=0.3)
     fig.tight_layout()
-    os.makedirs(os.path.dirname(os.path.abspath(path_png)), exist_ok=True)
-    fig.savefig(path_png, dpi=110)
-    plt.close(fig)
-    return path_png
+    return fig

@@ -466,9 +466,8 @@ def main(argv=None) -> int:
 
         default_config()
         if config.get("plot", True):  # and the figure's (seconds on a loaded machine), not after the run
-            import matplotlib
-            matplotlib.use("Agg")
-            import matplotlib.pyplot  # noqa: F401
+            import matplotlib.backends.backend_agg  # noqa: F401
+            import matplotlib.figure  # noqa: F401
         print("READY", flush=True)
         words = sys.stdin.readline().split()
         if len(words) != 2 or words[0] != "START":

@@ -17,10 +17,10 @@ import time
 import numpy as np
 
 from circumnav_jax.experiment import metrics, sweep
-from circumnav_jax.studies.output import write_results
+from circumnav_jax.studies.output import figure, save_all, write_results
 from circumnav_jax.studies.registry import SWEEP_STUDIES
 
-__all__ = ["run"]
+__all__ = ["run", "figures"]
 
 LABELS = {"rls": "RLS", "kf": "KF", "modified_kf": "modified KF", "bias_compensated_kf": "bias-compensated KF"}
 
@@ -38,14 +38,8 @@ def run(out_dir: str, a_values=None, vio_values=None, trials: int = 100, seed: i
     r = sweep.run_sweep(spec, store, study=SWEEP_STUDIES[spec.study], scenario=scenario, params=params,
                         progress=progress, scheduler=scheduler)
     ds = sweep.open_sweep(store)
-    methods = [str(m) for m in ds["method"].values]
-    rmse = np.sqrt(ds["mse_steady"].mean("trial").values)  # (a, vio, method)
-    rad = ds["radial_steady"].values  # (a, vio, trial, method)
-    rad_m, rad_lo, rad_hi = metrics.mean_ci(np.moveaxis(rad, 2, 0))
-    mse = np.moveaxis(ds["mse_steady"].values, 2, 0)
-    _, mse_lo, mse_hi = metrics.mean_ci(mse)
-    rmse_lo, rmse_hi = np.sqrt(np.maximum(mse_lo, 0)), np.sqrt(mse_hi)
-    files = _figures(out_dir, a_values, vio_values, methods, rmse, rmse_lo, rmse_hi, rad_m, rad_lo, rad_hi)
+    methods, rmse, _, _, rad_m, rad_lo, rad_hi = _stats(ds)
+    files = save_all(figures(ds), out_dir)
     best_a = {float(v): float(a_values[int(np.argmin(rmse[:, j, methods.index("modified_kf")]))])
               for j, v in enumerate(vio_values)}
     summary = {
@@ -60,14 +54,26 @@ def run(out_dir: str, a_values=None, vio_values=None, trials: int = 100, seed: i
     return summary
 
 
-def _figures(out_dir, a, vio, methods, rmse, rmse_lo, rmse_hi, rad, rad_lo, rad_hi):
-    from circumnav_jax.studies.output import pyplot
+def _stats(ds):
+    """methods, steady RMSE with its 95 % CI (lo, hi) and steady radial bias with its CI, each (a, vio, method)."""
+    ds = ds.transpose("trial", "a", "vio_sigma", "method", ...)
+    methods = [str(m) for m in ds["method"].values]
+    rad_m, rad_lo, rad_hi = metrics.mean_ci(ds["radial_steady"].values)
+    mse_m, mse_lo, mse_hi = metrics.mean_ci(ds["mse_steady"].values)
+    return (methods, np.sqrt(mse_m), np.sqrt(np.maximum(mse_lo, 0)), np.sqrt(mse_hi), rad_m, rad_lo, rad_hi)
 
-    plt = pyplot()
-    files = []
+
+def figures(ds) -> dict:
+    """``{PNG name: Figure}`` from the opened sweep store ``ds``: heatmaps of the steady RMSE and of the
+    steady radial bias per method over (a, vio_sigma), and both against vio_sigma at the grid a closest
+    to 0.05 with 95 % CI bands over trials."""
+    a, vio = ds["a"].values, ds["vio_sigma"].values
+    methods, rmse, rmse_lo, rmse_hi, rad, rad_lo, rad_hi = _stats(ds)
+    out = {}
     for name, val, cmap, label in (("rmse", rmse, "viridis", "steady RMSE (m)"),
                                    ("radial_bias", rad, "RdBu", "steady radial bias (m)")):
-        fig, axes = plt.subplots(1, len(methods), figsize=(4 * len(methods), 3.6), sharey=True)
+        fig, axes = figure((4 * len(methods), 3.6), 1, len(methods), layout=None, sharey=True, squeeze=False)
+        axes = axes[0]
         vmax = np.nanmax(np.abs(val)) if name == "radial_bias" else np.nanmax(val)
         vmin = -vmax if name == "radial_bias" else 0.0
         for ax, i in zip(axes, range(len(methods))):
@@ -78,13 +84,11 @@ def _figures(out_dir, a, vio, methods, rmse, rmse_lo, rmse_hi, rad, rad_lo, rad_
             ax.set_xlabel("tanh rate a")
             ax.set_title(LABELS.get(methods[i], methods[i]))
         axes[0].set_ylabel("VIO noise sigma (m per step)")
-        fig.colorbar(im, ax=axes, label=label, shrink=0.9)
-        fig.savefig(os.path.join(out_dir, f"heatmap_{name}.png"), dpi=110)
-        plt.close(fig)
-        files.append(f"heatmap_{name}.png")
+        fig.colorbar(im, ax=list(axes), label=label, shrink=0.9)
+        out[f"heatmap_{name}.png"] = fig
     # line plots against vio_sigma at the default a (closest grid value to 0.05), with 95 % CI bands
     ia = int(np.argmin(np.abs(a - 0.05)))
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    fig, axes = figure((11, 4), 1, 2)
     for i, m in enumerate(methods):
         axes[0].plot(vio, rmse[ia, :, i], "-o", label=LABELS.get(m, m))
         axes[0].fill_between(vio, rmse_lo[ia, :, i], rmse_hi[ia, :, i], alpha=0.2)
@@ -97,11 +101,8 @@ def _figures(out_dir, a, vio, methods, rmse, rmse_lo, rmse_hi, rad, rad_lo, rad_
     axes[1].axhline(0, color="k", lw=0.6)
     axes[0].legend(fontsize=8)
     fig.suptitle(f"a = {a[ia]:.3g}; bands: 95 % CI over trials")
-    fig.tight_layout()
-    fig.savefig(os.path.join(out_dir, "vs_vio_sigma.png"), dpi=110)
-    plt.close(fig)
-    files.append("vs_vio_sigma.png")
-    return files
+    out["vs_vio_sigma.png"] = fig
+    return out
 
 
 def _cut_text(methods, rad_a):

@@ -21,11 +21,10 @@ import time
 import numpy as np
 
 from circumnav_jax.experiment import sweep
-from circumnav_jax.studies.output import pyplot, save
-from circumnav_jax.studies.output import write_results
+from circumnav_jax.studies.output import figure, save_all, write_results
 from circumnav_jax.studies.registry import SWEEP_STUDIES
 
-__all__ = ["run", "EPSILON", "FRACTION", "LABELS"]
+__all__ = ["run", "figures", "EPSILON", "FRACTION", "LABELS"]
 
 EPSILON = np.array([0.1, 0.3, 0.5, 0.7, 0.9])
 FRACTION = np.array([0.1, 0.15, 0.2, 0.25, 0.3])
@@ -59,15 +58,13 @@ def run(out_dir: str, eps_values=None, frac_values=None, trials: int = 100, seed
     r = sweep.run_sweep(spec, store, study=SWEEP_STUDIES[spec.study], scenario=scenario, params=params,
                         progress=progress, scheduler=scheduler)
     ds = sweep.open_sweep(store)
-    methods = [str(m) for m in ds["method"].values]
-    occ = np.moveaxis(ds["mse_occluded"].values, 2, -1)  # (eps, frac, method, trial)
-    vis = np.moveaxis(ds["mse_visible"].values, 2, -1)
-    rmse, lo, hi = _rmse_ci(occ)
+    methods, occ, rmse, lo, hi, share = _stats(ds)
+    vis = np.moveaxis(ds["mse_visible"].transpose("epsilon", "occlusion_fraction", "trial", "method").values, 2, -1)
     rmse_vis = np.sqrt(np.nanmean(vis, -1))
-    anees = np.nanmean(np.moveaxis(ds["anees"].values, 2, -1), -1)
-    share = ds["occluded_share"].mean("trial").values  # (eps, frac): the same for every epsilon
+    anees = np.nanmean(np.moveaxis(ds["anees"].transpose("epsilon", "occlusion_fraction", "trial", "method").values,
+                                   2, -1), -1)
     ie = int(np.argmin(np.abs(eps - 0.5)))
-    files = _figures(out_dir, eps, frac, methods, rmse, lo, hi, share[ie], ie)
+    files = save_all(figures(ds), out_dir)
     flat = [m for i, m in enumerate(methods) if np.array_equal(occ[..., i, :], np.broadcast_to(
         occ[:1, :, i, :], occ[..., i, :].shape), equal_nan=True)]
     best_eps = {m: {f"{f:g}": float(eps[int(np.nanargmin(rmse[:, j, i]))]) for j, f in enumerate(frac)}
@@ -88,11 +85,27 @@ def run(out_dir: str, eps_values=None, frac_values=None, trials: int = 100, seed
     return summary
 
 
-def _figures(out_dir, eps, frac, methods, rmse, lo, hi, share, ie):
-    plt = pyplot()
-    files = []
-    fig, axes = plt.subplots(1, len(methods), figsize=(3.3 * len(methods) + 1.2, 3.4), sharey=True, layout="constrained")
-    axes = np.atleast_1d(axes)
+def _stats(ds):
+    """methods, per-trial occluded MSE (eps, frac, method, trial), its RMSE with 95 % CI (lo, hi) and the
+    measured occluded share (eps, frac)."""
+    ds = ds.transpose("epsilon", "occlusion_fraction", "trial", "method", ...)
+    occ = np.moveaxis(ds["mse_occluded"].values, 2, -1)
+    rmse, lo, hi = _rmse_ci(occ)
+    share = ds["occluded_share"].mean("trial").values  # the same for every epsilon
+    return [str(m) for m in ds["method"].values], occ, rmse, lo, hi, share
+
+
+def figures(ds) -> dict:
+    """``{PNG name: Figure}`` from the opened sweep store ``ds``: heatmaps of the occluded RMSE per method
+    over (epsilon, occlusion fraction); the occluded RMSE against the occlusion fraction with 95 % CI
+    bands, every method at the grid epsilon closest to 0.5 and the paper's DKF at every epsilon."""
+    eps, frac = ds["epsilon"].values, ds["occlusion_fraction"].values
+    methods, _, rmse, lo, hi, _ = _stats(ds)
+    ie = int(np.argmin(np.abs(eps - 0.5)))
+    out = {}
+    fig, axes = figure((3.3 * len(methods) + 1.2, 3.4), 1, len(methods), layout="constrained", sharey=True,
+                       squeeze=False)
+    axes = axes[0]
     vmax = np.nanmax(rmse)
     for ax, i in zip(axes, range(len(methods))):
         im = ax.imshow(rmse[..., i], origin="lower", aspect="auto", cmap="viridis", vmin=0.0, vmax=vmax)
@@ -107,11 +120,9 @@ def _figures(out_dir, eps, frac, methods, rmse, lo, hi, share, ie):
                 ax.text(b, a, f"{rmse[a, b, i]:.2f}", ha="center", va="center", fontsize=7, color="w")
     axes[0].set_ylabel("epsilon")
     fig.colorbar(im, ax=list(axes), label="occluded RMSE (m)", shrink=0.9)
-    fig.savefig(os.path.join(out_dir, "heatmap_rmse_occluded.png"), dpi=110)
-    plt.close(fig)
-    files.append("heatmap_rmse_occluded.png")
+    out["heatmap_rmse_occluded.png"] = fig
 
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    fig, axes = figure((11, 4), 1, 2)
     for i, m in enumerate(methods):
         axes[0].plot(frac, rmse[ie, :, i], "-o", label=LABELS.get(m, m))
         axes[0].fill_between(frac, lo[ie, :, i], hi[ie, :, i], alpha=0.2)
@@ -132,8 +143,8 @@ def _figures(out_dir, eps, frac, methods, rmse, lo, hi, share, ie):
     axes[0].legend(fontsize=7)
     axes[1].legend(fontsize=7)
     fig.suptitle("walking target; bands: 95 % CI over trials; dotted: the issue's 0.5 m", fontsize=10)
-    files.append(save(fig, out_dir, "vs_occlusion_fraction.png"))
-    return files
+    out["vs_occlusion_fraction.png"] = fig
+    return out
 
 
 def _report(out_dir, s, eps, frac, methods, rmse, lo, hi, share, ie):

@@ -27,11 +27,10 @@ import time
 import numpy as np
 
 from circumnav_jax.experiment import metrics, sweep
-from circumnav_jax.studies.output import pyplot, save
-from circumnav_jax.studies.output import write_results
+from circumnav_jax.studies.output import figure, save_all, write_results
 from circumnav_jax.studies.registry import SWEEP_STUDIES
 
-__all__ = ["run", "GRIDS"]
+__all__ = ["run", "figures", "GRIDS"]
 
 GRIDS = {
     "kp_kv": {"kp": np.array([0.5, 1.0, 1.5, 2.5]), "kv": np.array([0.5, 1.0, 1.5, 2.5])},
@@ -82,7 +81,7 @@ def run(out_dir: str, grids: dict | None = None, trials: int = 32, seed: int = 0
             "best": {px: float(vx[best[0]]), py: float(vy[best[1]]), "spacing_err_deg": float(s["spacing"][best]),
                      "radius_rms": float(s["radius_rms"][best]), "success_rate": float(s["success"][best])},
         }
-        files += _figures(out_dir, gname, px, vx, py, vy, s, defaults)
+        files += save_all(figures(ds, gname), out_dir)
     summary = {"study": "sweep-formation", "trials": trials, "seed": seed, "target_filter": "ci_dkf",
                "grids": results, "sweeps": sweeps, "figures": files, "seconds": time.perf_counter() - t0}
     _report(out_dir, summary)
@@ -90,9 +89,13 @@ def run(out_dir: str, grids: dict | None = None, trials: int = 32, seed: int = 0
     return summary
 
 
-def _figures(out_dir, gname, px, vx, py, vy, s, defaults):
-    plt = pyplot()
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
+def figures(ds, gname: str) -> dict:
+    """``{"heatmap_<gname>.png": Figure}`` from the opened store ``ds`` of grid ``gname``: radius error
+    RMS, spacing error and success rate over the two swept gains (red square: the defaults)."""
+    px, py = [d for d in ds["success"].dims if d not in ("trial", "method")]
+    vx, vy = ds[px].values, ds[py].values
+    s, defaults = _grid_summary(ds), json.loads(ds.attrs["defaults"])
+    fig, axes = figure((13, 3.8), 1, 3)
     for ax, (key, label, cmap, fmt, vmin, vmax) in zip(axes, (
             ("radius_rms", "radius error RMS (m)", "viridis", "{:.2f}", 0.0, None),
             ("spacing", "spacing error (deg)", "viridis", "{:.1f}", 0.0, None),
@@ -114,7 +117,7 @@ def _figures(out_dir, gname, px, vx, py, vy, s, defaults):
             ax.plot(list(vx).index(defaults[px]), list(vy).index(defaults[py]), "s", mfc="none", mec="r", ms=16)
         fig.colorbar(im, ax=ax, label=label, shrink=0.9)
     fig.suptitle(f"circumnavigation with a failure at 60 s: {px} x {py} (red square: the default)", fontsize=10)
-    return [save(fig, out_dir, f"heatmap_{gname}.png")]
+    return {f"heatmap_{gname}.png": fig}
 
 
 def _report(out_dir, s):

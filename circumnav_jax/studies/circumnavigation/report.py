@@ -1,4 +1,8 @@
-"""Figures (PNG) and the Markdown report of the circumnavigation study."""
+"""Figures (matplotlib Figures, saved as PNG) and the Markdown report of the circumnavigation study.
+
+:func:`figures` draws the study's figures (what :func:`write_figures` saves); :func:`tuning_figures`
+those of a gain-tuning result (:func:`circumnav_jax.experiment.tuning.tune`).
+"""
 
 from __future__ import annotations
 
@@ -6,17 +10,26 @@ import os
 
 import numpy as np
 
-from circumnav_jax.studies.output import pyplot, save
+from circumnav_jax.studies.output import figure, save_all
 from circumnav_jax.studies.circumnavigation.setup import N_SLOTS, OCCLUDERS, REFORM_TOL_DEG, STEADY_S, T_FAIL, WAYPOINTS
 
 COLORS = ["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink", "tab:gray"]
 
 
 
-
 def write_figures(out_dir, raw, scenario) -> list[str]:
-    plt = pyplot()
-    files = []
+    """Save :func:`figures` as PNGs in ``out_dir``; returns their names."""
+    return save_all(figures(raw, scenario), out_dir)
+
+
+def figures(raw, scenario) -> dict:
+    """``{PNG name: Figure}``: Fig. 8 trajectories (failure run, trial 0); radius, spacing and
+    target-estimate errors vs time (median, 5-95 % band); spacing error vs time per swarm size.
+
+    raw: per run name (``failure``, ``no_failure``, ``n2``..) the per-trial arrays of the study."""
+    from matplotlib.patches import Circle
+
+    out = {}
     every = scenario.record_every
     res = raw["failure"]
     t = (np.arange(res["spacing_t"].shape[1]) + 1) * every * scenario.dt
@@ -24,9 +37,9 @@ def write_figures(out_dir, raw, scenario) -> list[str]:
     # Fig. 8 in simulation: top-down trajectories with snapshots t0..t4 (trial 0)
     xy, tg, alive = res["xy_t"][0], res["target_t"][0], res["alive_t"][0]
     present = alive[0]
-    fig, ax = plt.subplots(figsize=(12, 5))
+    fig, ax = figure((12, 5))
     for c in OCCLUDERS:
-        ax.add_patch(plt.Circle(c[:2], c[2], color="0.6"))
+        ax.add_patch(Circle(c[:2], c[2], color="0.6"))
     ax.plot(WAYPOINTS[:, 0], WAYPOINTS[:, 1], ":", color="0.7", lw=1)
     ax.plot(tg[:, 0], tg[:, 1], "k-", lw=2, label="target")
     for i in np.flatnonzero(present):
@@ -51,10 +64,10 @@ def write_figures(out_dir, raw, scenario) -> list[str]:
     ax.set_ylabel("y (m)")
     ax.set_title(f"Fig. 8 in simulation (trial 0): quadrotor {2} fails at t2 = {T_FAIL:.0f} s (x: failed)")
     ax.legend(fontsize=8, loc="upper right")
-    files.append(save(fig, out_dir, "fig8_trajectories.png"))
+    out["fig8_trajectories.png"] = fig
 
     # radius error, spacing error, target-estimate error vs time (median and 5-95 % over trials)
-    fig, axes = plt.subplots(3, 1, figsize=(10, 8), sharex=True)
+    fig, axes = figure((10, 8), 3, 1, sharex=True)
     for ax, key, label in zip(axes, ("radius_t", "spacing_t", "est_t"),
                               ("radius error RMS over live quads (m)", "spacing error (deg)",
                                "target-estimate error (m)")):
@@ -71,11 +84,11 @@ def write_figures(out_dir, raw, scenario) -> list[str]:
     axes[0].legend(fontsize=8)
     axes[-1].set_xlabel("time (s); dashed: failure at t2")
     fig.suptitle(f"Median and 5-95 % band over {raw['failure']['spacing_t'].shape[0]} trials")
-    files.append(save(fig, out_dir, "errors_vs_time.png"))
+    out["errors_vs_time.png"] = fig
 
     # swarm-size adaptation
     ns = [n for n in range(2, N_SLOTS + 1) if f"n{n}" in raw]
-    fig, ax = plt.subplots(figsize=(8, 4))
+    fig, ax = figure((8, 4))
     for n in ns:
         v = raw[f"n{n}"]["spacing_t"]
         ax.plot(t, np.median(v, 0), color=COLORS[n - 2 if n - 2 < len(COLORS) else 0], label=f"N = {n}")
@@ -85,8 +98,48 @@ def write_figures(out_dir, raw, scenario) -> list[str]:
     ax.set_ylabel("spacing error (deg), median")
     ax.set_title("Swarm-size adaptation: spacing error vs time, no failure")
     ax.legend(fontsize=8, ncol=4)
-    files.append(save(fig, out_dir, "spacing_vs_n.png"))
-    return files
+    out["spacing_vs_n.png"] = fig
+    return out
+
+
+def tuning_figures(result) -> dict:
+    """``{name: Figure}`` of a :func:`~circumnav_jax.experiment.tuning.tune` result: ``"loss_curve"``
+    (training and validation objective per step), ``"improvement"`` (paired improvement over the
+    defaults per test scenario, 95 % CI), ``"terms"`` (the held-out objective's terms, default vs tuned)."""
+    lc, ev = result["loss_curve"], result["evaluation"]
+    fig, ax = figure((7, 3.5))
+    ax.plot(lc["step"], lc["loss"], lw=0.8, alpha=0.7, label="training batch (fresh trials each step)")
+    ax.plot(lc["val_step"], lc["val_loss"], "o-", label="validation (fixed trials)")
+    ax.axvline(result["best_step"], color="k", ls=":", label="chosen")
+    ax.set_xlabel("optimiser step")
+    ax.set_ylabel("objective J (surrogate)")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    out = {"loss_curve": fig}
+
+    names = list(ev)
+    imp = np.array([ev[k]["improvement"] for k in names])
+    lo, hi = np.array([ev[k]["ci"] for k in names]).T
+    fig, ax = figure((7, 3.5))
+    ax.bar(names, 100 * imp, yerr=[100 * (imp - lo), 100 * (hi - imp)], capsize=4)
+    ax.axhline(0, color="k", lw=0.8)
+    ax.set_ylabel("improvement over defaults (%)")
+    ax.set_title("paired over the test trials, 95 % CI")
+    ax.grid(alpha=0.3, axis="y")
+    out["improvement"] = fig
+
+    h = ev["held-out"]
+    terms = list(h["terms_default"])
+    x = np.arange(len(terms))
+    fig, ax = figure((7, 3.5))
+    ax.bar(x - 0.2, [h["terms_default"][t] for t in terms], 0.4, label="default")
+    ax.bar(x + 0.2, [h["terms_tuned"][t] for t in terms], 0.4, label="tuned")
+    ax.set_xticks(x, terms)
+    ax.set_yscale("log")
+    ax.set_ylabel("mean term (unweighted), held out")
+    ax.legend()
+    out["terms"] = fig
+    return out
 
 
 def write_report(out_dir, s) -> str:

@@ -1,4 +1,4 @@
-"""Figures (PNG) and the Markdown report of the dkf-occlusion study."""
+"""Figures (matplotlib Figures, saved as PNG) and the Markdown report of the dkf-occlusion study."""
 
 from __future__ import annotations
 
@@ -6,15 +6,13 @@ import os
 
 import numpy as np
 
-from circumnav_jax.studies.output import pyplot, save
+from circumnav_jax.studies.output import figure, save_all
 from circumnav_jax.studies.dkf_occlusion.setup import ALL, LABELS, METHODS, SINCE_BIN_S, SINCE_BINS, VARIANTS
 
 COLORS = {"event_dkf": "tab:blue", "always_fuse_dkf": "tab:purple", "ci_dkf": "tab:green",
           "local_kf": "tab:red", "centralized_kf": "k", "event_dkf_true_rel": "tab:cyan",
           "always_fuse_dkf_true_rel": "tab:pink"}
 THRESHOLD = 0.5
-
-
 
 
 def _shade(ax, t, visible):
@@ -27,8 +25,17 @@ def _shade(ax, t, visible):
 
 
 def write_figures(out_dir, raw, results, scenario) -> list[str]:
-    plt = pyplot()
-    files = []
+    """Save :func:`figures` as PNGs in ``out_dir``; returns their names."""
+    return save_all(figures(raw, results, scenario), out_dir)
+
+
+def figures(raw, results, scenario) -> dict:
+    """``{PNG name: Figure}``: per target variant Fig. 7 (trial 0, per quadrotor) and the mean error vs
+    time; RMSE visible/occluded, error since the occlusion began, pooled and per-instant ANEES, and
+    the sensitivity bars if run.
+
+    raw: per variant the per-trial arrays; results: the summary's ``variants``."""
+    out = {}
     every = scenario.record_every
     for variant in VARIANTS:
         res = raw[variant]
@@ -36,7 +43,7 @@ def write_figures(out_dir, raw, results, scenario) -> list[str]:
         t = (np.arange(n_t) + 1) * every * scenario.dt
         N = res["event_dkf"]["err_t"].shape[2]
         # Fig. 7 in simulation: one trial, per quadrotor
-        fig, axes = plt.subplots(N, 1, figsize=(10, 2.6 * N), sharex=True)
+        fig, axes = figure((10, 2.6 * N), N, 1, sharex=True)
         for i, ax in enumerate(np.atleast_1d(axes)):
             vis = res["diag"]["visible_t"][0, :, i]
             _shade(ax, t, vis)
@@ -50,10 +57,10 @@ def write_figures(out_dir, raw, results, scenario) -> list[str]:
         np.atleast_1d(axes)[0].legend(fontsize=7, ncol=2, loc="upper left")
         np.atleast_1d(axes)[-1].set_xlabel("time (s); grey: target occluded from this quadrotor")
         fig.suptitle(f"Fig. 7 in simulation ({variant} target, trial 0): measurement and estimation errors")
-        files.append(save(fig, out_dir, f"fig7_{variant}.png"))
+        out[f"fig7_{variant}.png"] = fig
 
         # mean estimation error over trials vs time, quad 1
-        fig, ax = plt.subplots(figsize=(10, 3.5))
+        fig, ax = figure((10, 3.5))
         occ_frac = 1.0 - res["diag"]["visible_t"][:, :, 0].mean(0)
         ax.fill_between(t, 0, occ_frac * 2.0, color="0.85", lw=0, label="share of trials occluded (x2 m)")
         for m in METHODS:
@@ -64,10 +71,10 @@ def write_figures(out_dir, raw, results, scenario) -> list[str]:
         ax.set_ylabel("mean $e^e_{1,k}$ (m)")
         ax.set_title(f"Quadrotor 1, mean over {res['event_dkf']['err_t'].shape[0]} trials ({variant} target)")
         ax.legend(fontsize=7, ncol=3)
-        files.append(save(fig, out_dir, f"mean_error_vs_time_{variant}.png"))
+        out[f"mean_error_vs_time_{variant}.png"] = fig
 
     # RMSE visible / occluded with CIs
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5), sharey=True)
+    fig, axes = figure((12, 4.5), 1, 2, sharey=True)
     x = np.arange(len(ALL))
     for ax, variant in zip(axes, VARIANTS):
         s = results[variant]
@@ -83,10 +90,10 @@ def write_figures(out_dir, raw, results, scenario) -> list[str]:
         ax.set_title(f"{variant} target: RMSE visible (plain) / occluded (hatched), 95 % CI")
     axes[0].set_ylabel("RMSE of $\\hat p_{i0}$ (m)")
     axes[0].legend(fontsize=8)
-    files.append(save(fig, out_dir, "rmse_visible_occluded.png"))
+    out["rmse_visible_occluded.png"] = fig
 
     # error vs time since the occlusion began
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5), sharey=True)
+    fig, axes = figure((12, 4.5), 1, 2, sharey=True)
     tb = (np.arange(SINCE_BINS) + 0.5) * SINCE_BIN_S
     for ax, variant in zip(axes, VARIANTS):
         s = results[variant]
@@ -100,11 +107,11 @@ def write_figures(out_dir, raw, results, scenario) -> list[str]:
         ax.set_title(f"{variant} target: RMSE while occluded (95 % CI over trials)")
     axes[0].set_ylabel("RMSE of $\\hat p_{i0}$ (m)")
     axes[0].legend(fontsize=7)
-    files.append(save(fig, out_dir, "error_since_occlusion.png"))
+    out["error_since_occlusion.png"] = fig
 
     # time-pooled ANEES with 95 % CIs over trials (no chi-square band: the steps and the
     # quadrotors of one trial are correlated, see consistency.py)
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5), sharey=True)
+    fig, axes = figure((12, 4.5), 1, 2, sharey=True)
     for ax, variant in zip(axes, VARIANTS):
         s = results[variant]
         v = np.array([s["anees"][m] for m in ALL])
@@ -116,10 +123,10 @@ def write_figures(out_dir, raw, results, scenario) -> list[str]:
         ax.set_xticklabels([m.replace("_", "\n", 1) for m in ALL], fontsize=7)
         ax.set_title(f"{variant} target: time-pooled position ANEES, 95 % CI over trials", fontsize=9)
     axes[0].legend(fontsize=8)
-    files.append(save(fig, out_dir, "anees.png"))
+    out["anees.png"] = fig
 
     # per-instant ANEES over trials (quadrotor 1) with the per-instant chi-square bounds
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5), sharey=True)
+    fig, axes = figure((12, 4.5), 1, 2, sharey=True)
     for ax, variant in zip(axes, VARIANTS):
         res = raw[variant]
         n_t = res["event_dkf"]["nees_t"].shape[1]
@@ -138,12 +145,12 @@ def write_figures(out_dir, raw, results, scenario) -> list[str]:
         ax.set_title(f"{variant} target: quadrotor 1's ANEES over trials, per instant", fontsize=9)
     axes[0].set_ylabel("ANEES (position, 2 dof)")
     axes[0].legend(fontsize=6, ncol=2)
-    files.append(save(fig, out_dir, "anees_vs_time.png"))
+    out["anees_vs_time.png"] = fig
 
     # sensitivity of the literal DKF to epsilon and Q (if run)
     sens = results["walking"].get("sensitivity")
     if sens:
-        fig, ax = plt.subplots(figsize=(8, 4))
+        fig, ax = figure((8, 4))
         names = list(sens)
         v = [sens[n]["rmse_occluded"]["event_dkf"] for n in names]
         c = [sens[n]["rmse_occluded"]["ci_dkf"] for n in names]
@@ -156,8 +163,8 @@ def write_figures(out_dir, raw, results, scenario) -> list[str]:
         ax.set_ylabel("RMSE occluded (m)")
         ax.set_title("Walking target: sensitivity to epsilon and the position entries of Q_i0")
         ax.legend(fontsize=8)
-        files.append(save(fig, out_dir, "sensitivity_walking.png"))
-    return files
+        out["sensitivity_walking.png"] = fig
+    return out
 
 
 def _f(v, nd=3):

@@ -1,4 +1,5 @@
-"""Figures (PNG) and the Markdown report of the real-uwb study (:func:`write_figures`, :func:`write_report`).
+"""Figures (matplotlib Figures, saved as PNG) and the Markdown report of the real-uwb study (:func:`figures`,
+:func:`write_figures`, :func:`write_report`).
 
 Every comparative sentence of the report is computed from the summary (no fixed claims).
 """
@@ -11,10 +12,10 @@ import re
 
 import numpy as np
 
-from circumnav_jax.studies.output import pyplot, save
+from circumnav_jax.studies.output import figure, save_all
 from circumnav_jax.studies.real_uwb.setup import LABELS, METHODS
 
-__all__ = ["COLORS", "SHORT", "write_figures", "write_report"]
+__all__ = ["COLORS", "SHORT", "figures", "write_figures", "write_report"]
 
 COLORS = {"rls": "tab:orange", "kf": "tab:blue", "modified_kf": "tab:green", "bias_compensated_kf": "tab:red",
           "range_ekf": "tab:purple"}
@@ -39,10 +40,18 @@ def _dead_reckoning_err(p0, t_rel, vio_sigma, period, n=4000):
 
 
 def write_figures(out_dir, first, names, arrays, grid_t, s) -> list[str]:
-    """first: the headline run's outputs for the first chunk of seeds: {method: {"err_t": (S, P, M),
-    "p_hat": (S, P, M, 2), ...}, "posterior", "vio_only", "start": (S, P) (s after the first range)}."""
-    plt = pyplot()
-    files = []
+    """Save :func:`figures` as PNGs in ``out_dir``; returns their names."""
+    return save_all(figures(first, names, arrays, grid_t, s), out_dir)
+
+
+def figures(first, names, arrays, grid_t, s) -> dict:
+    """``{PNG name: Figure}``: xy estimates of the first pair, error vs time per pair, the range-error
+    histogram, RMSE vs simulation and paper, the variants' RMSE, the NEES per method.
+
+    first: the headline run's outputs for the first chunk of seeds: {method: {"err_t": (S, P, M),
+    "p_hat": (S, P, M, 2), ...}, "posterior", "vio_only", "start": (S, P) (s after the first range)};
+    s: the summary."""
+    out = {}
     grid_t = np.asarray(grid_t, float)
     period = float(np.nanmedian(np.diff(grid_t[0])))
     start = np.asarray(first["start"], float)
@@ -52,7 +61,7 @@ def write_figures(out_dir, first, names, arrays, grid_t, s) -> list[str]:
     p = 0
     gv, t_rel = arrays.grid_valid[p], grid_t[p] - arrays.ev_t[p, 0]
     st = start[0, p] if np.isfinite(start[0, p]) else np.inf
-    fig, axes = plt.subplots(1, 2, figsize=(12, 6))
+    fig, axes = figure((12, 6), 1, 2)
     for ax, steady in zip(axes, (False, True)):
         g = arrays.grid_steady[p] if steady else gv
         truth = arrays.grid_p_true[p][g]
@@ -76,11 +85,11 @@ def write_figures(out_dir, first, names, arrays, grid_t, s) -> list[str]:
     axes[0].legend(fontsize=7, loc="best")
     fig.suptitle(f"{names[p]}: relative position $p_{{ij}} = p_i - p_j$ from real ranges vs motion capture "
                  f"(VIO seed 0; start {st:.1f} s after the first range)", fontsize=10)
-    files.append(save(fig, out_dir, f"xy_estimates_{names[p]}.png", dpi=110))
+    out[f"xy_estimates_{names[p]}.png"] = fig
 
     # (2) error against time per pair: mean and 5-95 % band over seeds, dead reckoning, start and steady lines
     vs = _vio_sigma(s)
-    fig, axes = plt.subplots(len(names), 1, figsize=(10, 3.0 * len(names)), sharex=True, squeeze=False)
+    fig, axes = figure((10, 3.0 * len(names)), len(names), 1, sharex=True, squeeze=False)
     for q, nm in enumerate(names):
         ax = axes[q, 0]
         g = arrays.grid_valid[q]
@@ -112,10 +121,10 @@ def write_figures(out_dir, first, names, arrays, grid_t, s) -> list[str]:
             ax.legend(fontsize=7, ncol=3, loc="upper right")
     axes[-1, 0].set_xlabel("time after the pair's first range (s)")
     fig.suptitle(f"Error against time, real ranges (mean and 5-95 % band over {n_seeds} VIO seeds)", fontsize=10)
-    files.append(save(fig, out_dir, "error_vs_time.png", dpi=110))
+    out["error_vs_time.png"] = fig
 
     # (3) range error histogram
-    fig, ax = plt.subplots(figsize=(7.5, 4.5))
+    fig, ax = figure((7.5, 4.5), dpi=120)
     errs = [arrays.ev_d[q][arrays.ev_valid[q]] - arrays.ev_gt[q][arrays.ev_valid[q]] for q in range(len(names))]
     lo_b = min(-0.6, min(float(e.min()) for e in errs))
     hi_b = max(1.0, max(float(e.max()) for e in errs))
@@ -134,11 +143,11 @@ def write_figures(out_dir, first, names, arrays, grid_t, s) -> list[str]:
     ax.set_title(f"Real drone-to-drone UWB range error ({n} ranges; mean {allr['mean']:+.3f}, std {allr['std']:.3f}, "
                  f"skew {allr['skewness']:.2f})", fontsize=9)
     ax.legend(fontsize=8)
-    files.append(save(fig, out_dir, "range_error_hist.png", dpi=120))
+    out["range_error_hist.png"] = fig
 
     # (4) RMSE: real data beside the simulation's Table I and the paper
     sim, paper = s["simulation_table_i"], s["paper_rmse_real_flights"]
-    fig, ax = plt.subplots(figsize=(9, 4.5))
+    fig, ax = figure((9, 4.5), dpi=120)
     xs, w = np.arange(len(METHODS)), 0.2
     for gi, (lab, k, col) in enumerate((("real, whole run", "rmse", "tab:cyan"),
                                         ("real, steady", "rmse_steady", "tab:blue"))):
@@ -156,12 +165,12 @@ def write_figures(out_dir, first, names, arrays, grid_t, s) -> list[str]:
     ax.set_ylabel("RMSE (m); real: 95 % CI over VIO seeds")
     ax.set_title("Table I: real ranges (pooled over pairs) vs simulation vs paper (range EKF: real only)", fontsize=10)
     ax.legend(fontsize=8)
-    files.append(save(fig, out_dir, "rmse_vs_simulation.png", dpi=120))
+    out["rmse_vs_simulation.png"] = fig
 
     # (5) variants: steady RMSE per method
     var = s["variants"]
     vn = list(var)
-    fig, ax = plt.subplots(figsize=(11, 4.8))
+    fig, ax = figure((11, 4.8), dpi=120)
     w = 0.8 / len(METHODS)
     for i, m in enumerate(METHODS):
         vals = np.array([var[v]["rmse_steady"][m] for v in vn])
@@ -175,10 +184,10 @@ def write_figures(out_dir, first, names, arrays, grid_t, s) -> list[str]:
     ax.set_ylabel("steady RMSE (m), pooled over pairs")
     ax.set_title("Variants of the real-data run (same VIO draws; 95 % CI over seeds)", fontsize=10)
     ax.legend(fontsize=7, ncol=3)
-    files.append(save(fig, out_dir, "variants_rmse.png", dpi=120))
+    out["variants_rmse.png"] = fig
 
     # (6) NEES per method: pooled ANEES, per pair, per seed and pair; the consistent value 2
-    fig, ax = plt.subplots(figsize=(8, 4.5))
+    fig, ax = figure((8, 4.5), dpi=120)
     rng = np.random.default_rng(1)
     for i, m in enumerate(METHODS):
         ax.bar(i, s["anees"][m], 0.6, color=COLORS[m], alpha=0.5, label="pooled" if i == 0 else None)
@@ -195,8 +204,8 @@ def write_figures(out_dir, first, names, arrays, grid_t, s) -> list[str]:
     ax.set_ylabel("NEES of the position, steady part")
     ax.set_title("Consistency on real data (time means of correlated 10 Hz samples: no chi-square band)", fontsize=9)
     ax.legend(fontsize=7)
-    files.append(save(fig, out_dir, "nees.png", dpi=120))
-    return files
+    out["nees.png"] = fig
+    return out
 
 
 def _f(v, nd=2):

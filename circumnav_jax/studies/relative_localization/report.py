@@ -1,4 +1,8 @@
-"""Figures (PNG) and the Markdown report of the relative-localization study."""
+"""Figures (matplotlib Figures, saved as PNG) and the Markdown report of the relative-localization study.
+
+:func:`figures` draws the per-trial curves (what :func:`write_figures` saves), :func:`summary_figures`
+the per-method bars from the JSON summary alone.
+"""
 
 from __future__ import annotations
 
@@ -7,20 +11,32 @@ import os
 import numpy as np
 
 from circumnav_jax.experiment import metrics
-from circumnav_jax.studies.output import pyplot, save
+from circumnav_jax.studies.output import figure, save_all
 from circumnav_jax.studies.relative_localization.setup import HYPOTHESIS_SHORT, LABELS, METHODS, PAPER_RMSE, SENSITIVITY
 
-COLORS = {"rls": "tab:orange", "kf": "tab:blue", "modified_kf": "tab:green", "bias_compensated_kf": "tab:red"}
+__all__ = ["figures", "summary_figures", "write_figures", "write_report"]
 
+COLORS = {"rls": "tab:orange", "kf": "tab:blue", "modified_kf": "tab:green", "bias_compensated_kf": "tab:red"}
+ORDER = ("kf", "modified_kf", "bias_compensated_kf", "rls")  # the methods, KFs first (the summary bars)
 
 
 def write_figures(out_dir, res, example, scenario, anees_bounds, hyp) -> list[str]:
-    plt = pyplot()
-    files = []
+    """Save :func:`figures` as PNGs in ``out_dir``; returns their names."""
+    return save_all(figures(res, example, scenario, anees_bounds, hyp), out_dir)
+
+
+def figures(res, example, scenario, anees_bounds, hyp) -> dict:
+    """The study's figures, ``{PNG name: Figure}``: Fig. 5(a) xy estimates of trial 0, Fig. 5(b) error
+    vs time, radial bias vs time, ANEES vs time, steady RMSE under the hypotheses.
+
+    res: per method the per-trial arrays of :func:`run_trials`; example: trial 0's ``truth`` and
+    per-method ``p_hat_t``; anees_bounds: the per-instant chi-square bounds; hyp: the summary's
+    ``hypotheses``."""
+    out = {}
     t = (np.arange(res["kf"]["err_t"].shape[1]) + 1) * scenario.record_every * scenario.dt
 
     # Fig. 5(a): xy estimates vs truth (trial 0)
-    fig, ax = plt.subplots(figsize=(6, 6))
+    fig, ax = figure((6, 6), dpi=120)
     ax.plot(example["truth"][:, 0], example["truth"][:, 1], "k-", lw=2, label="ground truth")
     for m in METHODS:
         ax.plot(example[m][:, 0], example[m][:, 1], color=COLORS[m], lw=0.8, alpha=0.8, label=LABELS[m])
@@ -29,10 +45,10 @@ def write_figures(out_dir, res, example, scenario, anees_bounds, hyp) -> list[st
     ax.set_ylabel("y (m)")
     ax.set_title("Fig. 5(a) in simulation: relative position estimates $\\hat p_{12}$ (trial 0)")
     ax.legend(loc="upper right", fontsize=8)
-    files.append(save(fig, out_dir, "fig5a_xy_estimates.png", dpi=120))
+    out["fig5a_xy_estimates.png"] = fig
 
     # Fig. 5(b): error vs time, mean and 5-95 % band over trials
-    fig, ax = plt.subplots(figsize=(8, 4.5))
+    fig, ax = figure((8, 4.5), dpi=120)
     for m in METHODS:
         e = res[m]["err_t"]
         ax.plot(t, e.mean(0), color=COLORS[m], label=LABELS[m])
@@ -45,10 +61,10 @@ def write_figures(out_dir, res, example, scenario, anees_bounds, hyp) -> list[st
     ax.set_ylabel("$e_{12,k} = \\|\\hat p_{12} - p_{12}\\|$ (m)")
     ax.set_title(f"Fig. 5(b) in simulation: error vs time (mean, 5-95 % band over {e.shape[0]} trials)")
     ax.legend(fontsize=8)
-    files.append(save(fig, out_dir, "fig5b_error_vs_time.png", dpi=120))
+    out["fig5b_error_vs_time.png"] = fig
 
     # radial error: the "inside the ground-truth circle" bias
-    fig, ax = plt.subplots(figsize=(8, 4.5))
+    fig, ax = figure((8, 4.5), dpi=120)
     for m in METHODS:
         r = res[m]["rad_t"]
         mean = r.mean(0)
@@ -62,10 +78,10 @@ def write_figures(out_dir, res, example, scenario, anees_bounds, hyp) -> list[st
     ax.set_ylabel("$\\|\\hat p_{12}\\| - \\|p_{12}\\|$ (m)")
     ax.set_title("Radial bias vs time (mean and 95 % CI of the mean)")
     ax.legend(fontsize=8)
-    files.append(save(fig, out_dir, "radial_bias_vs_time.png", dpi=120))
+    out["radial_bias_vs_time.png"] = fig
 
     # ANEES vs time with chi-square bounds
-    fig, ax = plt.subplots(figsize=(8, 4.5))
+    fig, ax = figure((8, 4.5), dpi=120)
     for m in METHODS:
         ax.plot(t, res[m]["nees_t"].mean(0), color=COLORS[m], label=LABELS[m])
     ax.axhspan(anees_bounds[0], anees_bounds[1], color="gray", alpha=0.3, label="95 % bounds per instant, chi2(2M)/M")
@@ -74,10 +90,10 @@ def write_figures(out_dir, res, example, scenario, anees_bounds, hyp) -> list[st
     ax.set_ylabel("ANEES (position, 2 dof)")
     ax.set_title("Consistency: ANEES over trials vs time")
     ax.legend(fontsize=8)
-    files.append(save(fig, out_dir, "anees_vs_time.png", dpi=120))
+    out["anees_vs_time.png"] = fig
 
     # hypotheses: steady RMSE per method and noise model
-    fig, ax = plt.subplots(figsize=(8, 4.5))
+    fig, ax = figure((8, 4.5), dpi=120)
     groups = ["default"] + list(hyp)
     width = 0.2
     for i, m in enumerate(METHODS):
@@ -97,8 +113,50 @@ def write_figures(out_dir, res, example, scenario, anees_bounds, hyp) -> list[st
     ax.set_ylabel("steady RMSE (m), 95 % CI")
     ax.set_title("Ranking under the noise hypotheses")
     ax.legend(fontsize=8)
-    files.append(save(fig, out_dir, "hypotheses_rmse.png", dpi=120))
-    return files
+    out["hypotheses_rmse.png"] = fig
+    return out
+
+
+def summary_figures(s) -> dict:
+    """From the JSON summary alone, ``{name: Figure}``: ``"methods"``, the whole-run and steady RMSE and
+    radial bias per method (95 % CIs, the paper's real-flight RMSEs as stars); ``"hypotheses"``, the
+    steady RMSE and radial bias of each method under the nominal noise and H1-H3."""
+    d = s["methods_detail"]
+    labels = [LABELS[m] for m in ORDER]
+    x = np.arange(len(ORDER))
+    fig, axes = figure((12, 4.2), 1, 2)
+    for ax, key, title in ((axes[0], "rmse", "RMSE of $\\hat p_{12}$ (m)"),
+                           (axes[1], "radial_bias", "radial bias $\\|\\hat p_{12}\\| - \\|p_{12}\\|$ (m)")):
+        whole = np.array([d[m][key] for m in ORDER])
+        steady = np.array([d[m][key + "_steady"] for m in ORDER])
+        lohi = np.array([d[m][key + "_steady_ci"] for m in ORDER])
+        ax.bar(x - 0.2, whole, 0.4, color="lightgray", label="whole run")
+        ax.bar(x + 0.2, steady, 0.4, color="tab:blue", label=f"after {s['burn_in_s']:g} s burn-in")
+        ax.errorbar(x + 0.2, steady, yerr=np.abs(lohi.T - steady), fmt="none", ecolor="k", capsize=4)
+        ax.axhline(0, color="k", lw=0.8)
+        ax.set_xticks(x, labels, rotation=15)
+        ax.set_title(title)
+    paper = [s["paper_rmse_real_flights"].get(m, np.nan) for m in ORDER]  # no paper number for ours
+    axes[0].plot(x, paper, "r*", ms=12, label="paper (real flights)")
+    for ax in axes:
+        ax.legend(fontsize=8)
+    fig.suptitle(f"Relative localization, {s['trials']} trials (95 % CIs)")
+    out = {"methods": fig}
+
+    cases = [("nominal", s["rmse_steady"], s["radial_bias_steady"])] + [
+        (HYPOTHESIS_SHORT.get(h, h), v["rmse_steady"], v["radial_bias_steady"]) for h, v in s["hypotheses"].items()]
+    fig, axes = figure((12, 4.2), 1, 2)
+    w = 0.8 / len(cases)
+    for i, (name, rmse, rad) in enumerate(cases):
+        axes[0].bar(x + (i - (len(cases) - 1) / 2) * w, [rmse[m] for m in ORDER], w, label=name)
+        axes[1].bar(x + (i - (len(cases) - 1) / 2) * w, [rad[m] for m in ORDER], w, label=name)
+    for ax, title in zip(axes, ("steady RMSE (m)", "steady radial bias (m)")):
+        ax.axhline(0, color="k", lw=0.8)
+        ax.set_xticks(x, labels, rotation=15)
+        ax.set_title(title)
+    axes[0].legend(fontsize=8)
+    out["hypotheses"] = fig
+    return out
 
 
 

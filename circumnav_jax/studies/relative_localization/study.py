@@ -77,10 +77,12 @@ def _summaries(res: dict, first_instant: int) -> dict:
 
 
 def run(config: StudyConfig = StudyConfig(), out_dir: str | None = None, scenario: Scenario | None = None,
-        params: Params | None = None, figures: bool = True) -> dict:
+        params: Params | None = None, figures: bool = True, figure_data: dict | None = None) -> dict:
     """Run the study; write results.json, report.md and PNG figures to ``out_dir`` if given.
 
-    Returns the JSON summary (see the CLI for its keys).
+    Returns the JSON summary (see the CLI for its keys). A ``figure_data`` dict is filled with the
+    arguments of :func:`report.figures` (the per-trial arrays), so ``report.figures(**figure_data)``
+    draws the study's figures without reading its PNGs.
     """
     t0 = time.perf_counter()
     scenario = scenario or Scenario(n_agents=2, n_steps=900, dt=0.1)
@@ -170,13 +172,16 @@ def run(config: StudyConfig = StudyConfig(), out_dir: str | None = None, scenari
                 "range_rmse_after_alg1": float(np.sqrt(np.mean(res["uwb"]["d_err"] ** 2)))},
         "seconds": seconds,
     }
+    example = {"truth": res["truth"]["p_t"][0], **{m: res[m]["p_hat_t"][0] for m in METHODS}}
+    data = dict(res=res, example=example, scenario=scenario, anees_bounds=anees_bounds, hyp=hyp)
+    if figure_data is not None:
+        figure_data.update(data)
     if out_dir is not None:
         os.makedirs(out_dir, exist_ok=True)
         if figures:
             import circumnav_jax.studies.relative_localization.report as rep
 
-            example = {"truth": res["truth"]["p_t"][0], **{m: res[m]["p_hat_t"][0] for m in METHODS}}
-            summary["figures"] = rep.write_figures(out_dir, res, example, scenario, anees_bounds, hyp)
+            summary["figures"] = rep.write_figures(out_dir, **data)
             rep.write_report(out_dir, summary, scenario)
         summary["seconds_total"] = time.perf_counter() - t0
         write_results(out_dir, summary)
