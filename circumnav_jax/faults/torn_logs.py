@@ -16,7 +16,8 @@ record, when the file is created):
 
 * ``truncate``: cut at an offset (a crash mid-write, a lost tail);
 * ``zero_tail``: the bytes from an offset to the end zeroed, the size kept (a filesystem that
-  extended the file before its data reached the disk);
+  extended the file before its data reached the disk); a record whose bytes past the offset
+  were zero already is intact, and expected;
 * ``flip``: 1 to 8 bytes XORed with a random non-zero byte (media corruption);
 * ``overwrite``: a run of 1 byte to two records' length replaced by random bytes;
 * ``append_garbage``: random bytes appended, with record magics in them, or a record's torn
@@ -167,11 +168,13 @@ def _damage(rng, mode: str, data: bytes, written: list[dict], hdr_end: int):
         w = written[int(rng.integers(len(written)))]
         return data[w["start"]:w["start"] + int(rng.integers(1, w["end"] - w["start"]))]
 
-    if mode in ("truncate", "zero_tail"):
-        lo = 0 if mode == "truncate" else hdr_end
-        c = int(rng.integers(lo, size))
-        out = data[:c] if mode == "truncate" else data[:c] + bytes(size - c)
-        return out, {int(s): int(s) for s, e in zip(starts, ends) if e <= c}, {"offset": c, "bytes": size - c}
+    if mode == "truncate":
+        c = int(rng.integers(0, size))
+        return data[:c], {int(s): int(s) for s, e in zip(starts, ends) if e <= c}, {"offset": c, "bytes": size - c}
+    if mode == "zero_tail":  # a byte that was zero already is not changed: its record is intact
+        c = int(rng.integers(hdr_end, size))
+        changed = c + np.flatnonzero(np.frombuffer(data, np.uint8)[c:])
+        return data[:c] + bytes(size - c), untouched(changed), {"offset": c, "bytes": size - c}
     if mode == "flip":
         pos = np.unique(rng.integers(hdr_end, size, int(rng.integers(1, 9))))
         buf = np.frombuffer(data, np.uint8).copy()

@@ -24,7 +24,7 @@ def quick_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("results")
     proc = subprocess.run(
         [sys.executable, "-m", "circumnav_jax.cli.main", "reproduce", "--quick", "--out", str(out), "--json"],
-        capture_output=True, text=True, timeout=900,
+        capture_output=True, text=True, timeout=3600,  # only a hang: about 5 min on 2 idle cores, 15 min seen under heavy load
     )
     assert proc.returncode == 0, proc.stderr
     return out, json.loads(proc.stdout)
