@@ -30,6 +30,7 @@ import os
 
 import jax
 import numpy as np
+from jax import export as jax_export  # the submodule (not loaded by `import jax` before jax 0.7)
 
 from circumnav_jax import __version__
 from circumnav_jax.agent.functions import agent_functions
@@ -110,7 +111,7 @@ def export_agent(out_dir: str, n_agents: int, params, cl, *,
             return pack(fn(unpack((f, i, b), pin)), pout)
 
         specs = [jax.ShapeDtypeStruct((pin["sizes"][t],), t) for t in DTYPES]
-        exp = jax.export.export(jax.jit(packed), platforms=["cpu"])(*specs)
+        exp = jax_export.export(jax.jit(packed), platforms=["cpu"])(*specs)
         blob = bytes(exp.serialize())
         fname = f"{name}.jaxexport"
         tmp = os.path.join(out_dir, fname + ".tmp")

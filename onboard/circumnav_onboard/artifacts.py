@@ -191,6 +191,20 @@ def _enable_x64():
     return jax
 
 
+def _initialise_lapack() -> None:
+    """Have jax set up its CPU LAPACK kernels before a deserialised function calls one.
+
+    jax (0.6 and 0.7 at least) sets them up lazily, when it first lowers a linear-algebra op; a
+    deserialised function only calls them (``lapack_dgetrf_ffi``, ...), so in a fresh process
+    that never lowered one, the call crashed the process (segmentation fault, measured with jax
+    0.6.1 and 0.7.0). Lowering one tiny solve sets them up; it costs one small compilation.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    jax.jit(jnp.linalg.solve).lower(jnp.eye(2), jnp.ones(2)).compile()
+
+
 def load_artifacts(directory: str, *, expected_agents: int | None = None, warm_up: int = 20) -> Artifacts:
     """Load, check, compile ahead of time and (``warm_up`` > 0) warm up the exported functions."""
     mpath = os.path.join(directory, "manifest.json")
@@ -232,6 +246,9 @@ def load_artifacts(directory: str, *, expected_agents: int | None = None, warm_u
         blobs[name] = blob
     jax = _enable_x64()
     from jax import export as jexport
+
+    if any(b"lapack_" in blob for blob in blobs.values()):
+        _initialise_lapack()
 
     functions = {}
     for name in names:
