@@ -194,7 +194,7 @@ def test_log_export_csv_reads_back_the_same_float64_values(flight_log, capsys):
     assert main(["log", "export", str(flight_log), "--format", "csv"]) == 0
     out = flight_log.with_suffix(".csv")  # the default path
     assert str(out) in capsys.readouterr().out
-    df = pd.read_csv(out, float_precision="round_trip")  # pandas' default parser may round the last digit
+    df = pd.read_csv(out, dtype=str)  # parsed below by numpy (correctly rounded); pandas < 3.1 may round the last digit
     log = F.read_flight_log(str(flight_log))
     for i, rec in enumerate(log.records):
         for name, v in _expected_cells(rec).items():
