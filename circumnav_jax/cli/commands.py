@@ -12,6 +12,7 @@ import os
 import sys
 import time
 
+from circumnav_jax.cli.options import print_json
 from circumnav_jax.experiment.jax_setup import configure
 
 STUDIES = ("relative-localization", "dkf-occlusion", "circumnavigation", "real-uwb")
@@ -21,11 +22,6 @@ REPRODUCE_TRIALS = {"relative-localization": (1000, 100), "dkf-occlusion": (1000
 SWEEP_STUDIES = ("relative-localization", "dkf-occlusion", "circumnavigation")
 """The sweepable studies' names (the parser's choices; their adapters are
 ``circumnav_jax.studies.registry.SWEEP_STUDIES``)."""
-
-
-def _print_json(obj) -> None:
-    json.dump(obj, sys.stdout, indent=2, default=float)
-    sys.stdout.write("\n")
 
 
 def _study(name: str, trials: int, seed: int, out: str | None, quick: bool = False,
@@ -82,7 +78,7 @@ def cmd_study(args) -> int:
                quiet=args.json, target_filter=args.target_filter, tuned=args.tuned, data=args.data,
                experiment=args.experiment, noise=args.noise)
     if args.json:
-        _print_json(s)
+        print_json(s)
     else:
         _print_human(args.name, s, args.out)
     return 0
@@ -91,14 +87,13 @@ def cmd_study(args) -> int:
 def cmd_fit_noise(args) -> int:
     configure(args.float32)
     from circumnav_jax.studies.real_uwb.fit_command import fit_experiment
-
     from circumnav_jax.studies.real_uwb.setup import METHODS
 
     methods = tuple(m.strip() for m in args.methods.split(",") if m.strip()) if args.methods else METHODS
     doc = fit_experiment(args.data, args.experiment, steps=args.steps, seeds=args.seeds, seed=args.seed,
                          float32=args.float32, out=args.out, progress=not args.json, methods=methods)
     if args.json:
-        _print_json(doc)
+        print_json(doc)
     else:
         for m, fields in doc["fitted"].items():
             print(f"{m:22s} " + ", ".join(f"{f} {v:.3g}" for f, v in fields.items()))
@@ -169,7 +164,7 @@ def cmd_reproduce(args) -> int:
             f.write(f"- [{name}]({name}/report.md): sweep study, {s['trials']} trials per grid point, "
                     f"{s['seconds']:.1f} s\n")
     if args.json:
-        _print_json(summary)
+        print_json(summary)
     else:
         print(f"all studies: {summary['seconds']:.1f} s; index: {os.path.join(out, 'report.md')}")
     return 0
@@ -219,7 +214,7 @@ def cmd_sweep(args) -> int:
             scheduler.close()
             cluster.close()
     if args.json:
-        _print_json(r)
+        print_json(r)
     else:
         print(f"sweep {args.study}: {r['blocks_done']}/{r['blocks']} blocks ({r['blocks_skipped']} already done) "
               f"in {r['seconds']:.1f} s -> {r['store']}")
@@ -230,7 +225,8 @@ def cmd_bench(args) -> int:
     configure(args.float32)
     import numpy as np
 
-    from circumnav_jax.bench import closed_loop as bench_closed_loop, filters as bench_filters
+    from circumnav_jax.bench import closed_loop as bench_closed_loop
+    from circumnav_jax.bench import filters as bench_filters
 
     dtype = np.float32 if args.float32 else np.float64
     t0 = time.perf_counter()
@@ -265,7 +261,7 @@ def cmd_bench(args) -> int:
                                        args.tuning_repeats, dtype=dtype)
     r["seconds_total"] = time.perf_counter() - t0
     if args.json:
-        _print_json(r)
+        print_json(r)
     else:
         print(f"modified KF ({r['dtype']}, {r['trials']} trials x {r['steps']} steps, {len(r['devices'])} devices): "
               f"{r['modified_kf_steps_per_s'] / 1e6:.2f} M filter-steps/s (median of {r['repeats']})")
@@ -297,7 +293,7 @@ def cmd_export(args) -> int:
     m = export_agent(args.out, args.agents, default_params(), default_closed_loop_params(args.agents), tuned=tuned,
                      tuned_path=args.tuned, rel_filter=args.rel_filter, target_filter=args.target_filter)
     if args.json:
-        _print_json({"out": args.out, "n_agents": m["n_agents"], "param_hash": m["param_hash"],
+        print_json({"out": args.out, "n_agents": m["n_agents"], "param_hash": m["param_hash"],
                      "functions": {k: v["sha256"] for k, v in m["functions"].items()},
                      "rel_filter": m["rel_filter"], "target_filter": m["target_filter"]})
     else:
@@ -321,7 +317,7 @@ def cmd_sitl(args) -> int:
         print(f"circumnav: error: {e}", file=sys.stderr)
         return 2
     if args.json:
-        _print_json({k: r[k] for k in ("autopilot", "radius_rms", "spacing_err_deg", "spacing_tail_max_deg",
+        print_json({k: r[k] for k in ("autopilot", "radius_rms", "spacing_err_deg", "spacing_tail_max_deg",
                                        "reform_seconds", "min_separation", "min_sep", "failed_agent_mode",
                                        "failed_agent_controlled", "failed_vehicle", "handshake_seconds",
                                        "step_latency_p99_ms", "jitter_p99_ms", "overruns", "failsafe_events",
@@ -338,11 +334,10 @@ def cmd_bench_onboard(args) -> int:
     configure(False)
     import tempfile
 
-    from circumnav_onboard.bench import run_bench
-
     from circumnav_jax.agent.export import export_agent
     from circumnav_jax.sim.closed_loop import default_closed_loop_params
     from circumnav_jax.sim.scenario import default_params
+    from circumnav_onboard.bench import run_bench
 
     tuned = None
     if args.tuned:
@@ -353,7 +348,7 @@ def cmd_bench_onboard(args) -> int:
                      tuned_path=args.tuned)
         r = run_bench(d, args.seconds, realtime_priority=None if args.no_realtime else 10)
     if args.json:
-        _print_json(r)
+        print_json(r)
     else:
         print(f"{r['n_agents']} agents, {r['ticks']} ticks at 10 Hz ({r['scheduler']}, {r['cpu_count']} cores): "
               f"step latency p99 {r['step_latency_p99_ms']:.3f} ms (worst agent; p50 "
@@ -372,14 +367,14 @@ def cmd_replay(args) -> int:
     out = {k: v for k, v in r.items() if k != "header"}
     if r["status"] == "no_calls":  # nothing replayed: not "identical", and no variant to compare
         if args.json:
-            _print_json(out)
+            print_json(out)
         else:
             print(f"{args.log}: NOTHING REPLAYED: {r['reason']}")
         return 1
     if args.variant:
         out["variant"] = compare_variant(args.log, args.variant, args.artifacts)
     if args.json:
-        _print_json(out)
+        print_json(out)
     else:
         print(f"{args.log}: {sum(r['calls'].values())} calls replayed "
               f"({', '.join(f'{k} {v}' for k, v in r['calls'].items())}): "
@@ -417,7 +412,7 @@ def cmd_tune(args) -> int:
     quiet = args.json or not sys.stderr.isatty()
     r = tune(cfg, tuning_study(cfg.scenario), out=args.out, progress=False if quiet else None)
     if args.json:
-        _print_json({k: r[k] for k in ("heldout_improvement", "heldout_improvement_ci", "seconds", "grad_cost_ratio",
+        print_json({k: r[k] for k in ("heldout_improvement", "heldout_improvement_ci", "seconds", "grad_cost_ratio",
                                        "grad_step_seconds_median", "forward_seconds_median", "compile_seconds", "values",
                                        "default_values", "best_step", "steps_run", "stopped_early")}
                     | {"evaluation": {k: {m: v[m] for m in ("improvement", "ci", "default", "tuned")}
@@ -444,7 +439,7 @@ def cmd_faults(args) -> int:
     progress = None if args.json else (lambda m: print(m, file=sys.stderr, flush=True))
     s = run_campaign(args.out, seed=args.seed, quick=args.quick, sections=sections, progress=progress)
     if args.json:
-        _print_json({k: v for k, v in s.items() if k != "sections"} | {"out": args.out})
+        print_json({k: v for k, v in s.items() if k != "sections"} | {"out": args.out})
     else:
         for label, ok in s["checks"].items():
             print(f"{'ok    ' if ok else 'FAILED'} {label}")

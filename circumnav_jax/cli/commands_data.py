@@ -17,14 +17,10 @@ from __future__ import annotations
 
 import json
 import math
-import sys
+
+from circumnav_jax.cli.options import print_json
 
 __all__ = ["add_parsers", "cmd_import_flight", "cmd_log_export", "cmd_log_info"]
-
-
-def _print_json(obj) -> None:
-    json.dump(obj, sys.stdout, indent=2, default=float)
-    sys.stdout.write("\n")
 
 
 def _named(values, what: str, n: int) -> dict:
@@ -57,7 +53,7 @@ def cmd_import_flight(args) -> int:
         tags_file=args.tags, ignore_nodes=args.ignore_node or (), uwb_offset=offset, clock=args.uwb_clock,
         ulog_offsets=_named(args.ulog_offset, "--ulog-offset", 1), origins=_named(args.origin, "--origin", 3))
     if args.json:
-        _print_json(s)
+        print_json(s)
         return 0
     r, c = s["ranges"], s["clock"]
     where = f"{s['data_dir']}/{s['experiment']}"
@@ -78,7 +74,7 @@ def cmd_log_export(args) -> int:
 
     s = export_log(args.log, args.out, args.format)
     if args.json:
-        _print_json(s)
+        print_json(s)
     else:
         rd = s["read"]
         damage = (f"; {rd['corrupt_records']} corrupt records, {rd['skipped_bytes']} bytes skipped"
@@ -93,7 +89,7 @@ def cmd_log_info(args) -> int:
 
     s = log_info(args.log)
     if args.json:
-        _print_json(s)
+        print_json(s)
         return 0
     rd = s["read"]
     print(f"{s['log']}: {rd['records']} records, {rd['corrupt_records']} corrupt, {rd['skipped_bytes']} bytes skipped"

@@ -11,12 +11,11 @@ report.md and results.json; re-running the same command resumes (finished blocks
 
 from __future__ import annotations
 
-import argparse
 import importlib
-import json
 import os
-import sys
 from typing import Callable, NamedTuple
+
+from circumnav_jax.cli.options import positive_int, print_json
 
 __all__ = ["SWEEP_STUDY_RUNS", "SweepStudyRun", "add_parsers", "cmd_sweep_study", "run_sweep_study",
            "reproduce_sweeps", "sweep_runs"]
@@ -134,8 +133,7 @@ def cmd_sweep_study(args) -> int:
         s = run_sweep_study(args.name, out, quick=args.quick, trials=args.trials, seed=args.seed,
                             float32=args.float32, progress=False if args.json else None, scheduler=scheduler)
     if args.json:
-        json.dump(s, sys.stdout, indent=2, default=float)
-        sys.stdout.write("\n")
+        print_json(s)
     else:
         print(_line(args.name, s, out))
     return 0
@@ -153,13 +151,6 @@ def reproduce_sweeps(out: str, quick: bool, seed: int, float32: bool, quiet: boo
     return results
 
 
-def _positive_int(v: str) -> int:  # (as the parser's; this module imports neither it nor commands: no circle)
-    i = int(v)
-    if i < 1:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {v}")
-    return i
-
-
 def add_parsers(sub) -> None:
     """Register ``sweep-study`` on the ``circumnav`` subparsers ``sub``."""
     p = sub.add_parser("sweep-study", help="a sweep study: grid(s) x M trials, heatmaps and report.md (resumable)",
@@ -168,12 +159,12 @@ def add_parsers(sub) -> None:
     p.add_argument("--out", default=None, metavar="DIR",
                    help="directory for the Zarr store(s), report.md, results.json and figures (default results/NAME; "
                         "re-running resumes)")
-    p.add_argument("--trials", type=_positive_int, default=None,
+    p.add_argument("--trials", type=positive_int, default=None,
                    help="trials per grid point (default: " + ", ".join(f"{n} {e.trials}" for n, e in
                                                                       SWEEP_STUDY_RUNS.items()) + "; --quick: 2-4)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quick", action="store_true", help="a smoke run: 2 x 2 grids, a few trials, short scenarios")
-    p.add_argument("--dask-local", type=_positive_int, default=None, metavar="N",
+    p.add_argument("--dask-local", type=positive_int, default=None, metavar="N",
                    help="start a local Dask cluster of N worker processes")
     p.add_argument("--scheduler", default=None, help="a Dask scheduler address tcp://HOST:PORT: blocks become tasks")
     p.add_argument("--json", action="store_true", help="print the study's summary as one JSON object on stdout")

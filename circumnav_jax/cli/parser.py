@@ -29,14 +29,15 @@ from circumnav_jax.cli.commands import (
     cmd_bench_onboard,
     cmd_export,
     cmd_faults,
+    cmd_fit_noise,
     cmd_replay,
     cmd_reproduce,
     cmd_sitl,
-    cmd_fit_noise,
     cmd_study,
     cmd_sweep,
     cmd_tune,
 )
+from circumnav_jax.cli.options import positive_int
 
 __all__ = ["build_parser"]
 
@@ -57,10 +58,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("study", help="run one study")
     s.add_argument("name", choices=STUDIES)
-    s.add_argument("--trials", type=_positive_int, default=1000)
+    s.add_argument("--trials", type=positive_int, default=1000)
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--out", default=None, help="directory for report.md, results.json and figures")
-    s.add_argument("--chunk-size", type=_positive_int, default=None)
+    s.add_argument("--chunk-size", type=positive_int, default=None)
     s.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     s.add_argument("--float32", action="store_true", help="run in float32 (default float64)")
     s.add_argument("--target-filter", choices=("ci_dkf", "event_dkf"), default=None,
@@ -78,8 +79,8 @@ def build_parser() -> argparse.ArgumentParser:
     fn = sub.add_parser("fit-noise", help="fit the relative filters' noise to a real UWB recording (maximum likelihood)")
     fn.add_argument("--data", default=None, metavar="DIR", help="a data folder in the MILUV layout (default: the shipped sample)")
     fn.add_argument("--experiment", default=None, metavar="NAME", help="the experiment folder inside --data")
-    fn.add_argument("--steps", type=_positive_int, default=120, help="optax (Adam) steps per filter")
-    fn.add_argument("--seeds", type=_positive_int, default=2, help="VIO-noise draws the likelihood averages over")
+    fn.add_argument("--steps", type=positive_int, default=120, help="optax (Adam) steps per filter")
+    fn.add_argument("--seeds", type=positive_int, default=2, help="VIO-noise draws the likelihood averages over")
     fn.add_argument("--seed", type=int, default=0)
     fn.add_argument("--methods", default=None, metavar="M1,M2",
                     help="the filters to fit (default all: rls, kf, modified_kf, bias_compensated_kf, range_ekf)")
@@ -103,15 +104,15 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--param", action="append", default=None,
                    help="name=lo:hi:n or name=v1,v2,... (repeatable; --list-params shows the study's names)")
     w.add_argument("--list-params", action="store_true", help="print the study's sweepable parameters and exit")
-    w.add_argument("--steps", type=_positive_int, default=None,
+    w.add_argument("--steps", type=positive_int, default=None,
                    help="scenario length in steps of 0.1 s (default: the study's, 900 / 1200 / 1200)")
-    w.add_argument("--trials", type=_positive_int, default=200)
+    w.add_argument("--trials", type=positive_int, default=200)
     w.add_argument("--seed", type=int, default=0)
     w.add_argument("--out", default=None, help="the Zarr store (re-running resumes it)")
-    w.add_argument("--grid-rows", type=_positive_int, default=1, help="rows of the first parameter per block")
-    w.add_argument("--trial-chunk", type=_positive_int, default=100)
+    w.add_argument("--grid-rows", type=positive_int, default=1, help="rows of the first parameter per block")
+    w.add_argument("--trial-chunk", type=positive_int, default=100)
     w.add_argument("--scheduler", default=None, help="a Dask scheduler address tcp://HOST:PORT: blocks become tasks")
-    w.add_argument("--dask-local", type=_positive_int, default=None, metavar="N",
+    w.add_argument("--dask-local", type=positive_int, default=None, metavar="N",
                    help="start a local Dask cluster of N worker processes")
     w.add_argument("--json", action="store_true")
     w.add_argument("--float32", action="store_true")
@@ -122,20 +123,20 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--params", default="kp,kv,k_rho,g,U1,U2,a",
                    help="comma-separated names to tune (the rest frozen); --list-params shows them")
     t.add_argument("--list-params", action="store_true", help="print the tunable parameters and exit")
-    t.add_argument("--steps", type=_positive_int, default=200, help="optimiser steps")
-    t.add_argument("--trials", type=_positive_int, default=64, help="trials per step (fresh seeds each step)")
+    t.add_argument("--steps", type=positive_int, default=200, help="optimiser steps")
+    t.add_argument("--trials", type=positive_int, default=64, help="trials per step (fresh seeds each step)")
     t.add_argument("--horizon", type=float, default=60.0, help="simulated seconds per trial (dt 0.1 s)")
-    t.add_argument("--agents", type=_positive_int, default=3, help="swarm size N (G is tuned for this N)")
+    t.add_argument("--agents", type=positive_int, default=3, help="swarm size N (G is tuned for this N)")
     t.add_argument("--optimizer", default="adam", help="an optax optimizer by name (adam, adamw, sgd, lion, ...)")
     t.add_argument("--lr", type=float, default=0.05, help="learning rate (in the unconstrained coordinates)")
     t.add_argument("--clip", type=float, default=1.0, help="gradient clipping by global norm (0: none)")
     t.add_argument("--weights", default="1,1,1,0.01",
                    help="objective weights radius,spacing,target,effort (m^2, arc m^2, m^2, (m/s^2)^2)")
     t.add_argument("--sharpness", type=float, default=20.0, help="the smooth saturation surrogate's p")
-    t.add_argument("--validation-trials", type=_positive_int, default=128)
-    t.add_argument("--test-trials", type=_positive_int, default=256)
-    t.add_argument("--eval-every", type=_positive_int, default=20)
-    t.add_argument("--patience", type=_positive_int, default=4, help="validations without improvement before stopping")
+    t.add_argument("--validation-trials", type=positive_int, default=128)
+    t.add_argument("--test-trials", type=positive_int, default=256)
+    t.add_argument("--eval-every", type=positive_int, default=20)
+    t.add_argument("--patience", type=positive_int, default=4, help="validations without improvement before stopping")
     t.add_argument("--target-filter", choices=("ci_dkf", "event_dkf"), default="ci_dkf",
                    help="the agents' target filter (event_dkf, the paper's, is the one with epsilon)")
     t.add_argument("--seed", type=int, default=0)
@@ -145,26 +146,26 @@ def build_parser() -> argparse.ArgumentParser:
     t.set_defaults(func=cmd_tune)
 
     b = sub.add_parser("bench", help="filter and closed-loop throughput vs NumPy and filterpy baselines")
-    b.add_argument("--trials", type=_positive_int, default=8192)
-    b.add_argument("--steps", type=_positive_int, default=900)
-    b.add_argument("--repeats", type=_positive_int, default=5)
+    b.add_argument("--trials", type=positive_int, default=8192)
+    b.add_argument("--steps", type=positive_int, default=900)
+    b.add_argument("--repeats", type=positive_int, default=5)
     b.add_argument("--json", action="store_true")
     b.add_argument("--float32", action="store_true")
     b.add_argument("--closed-loop-trials", type=int, default=4096,
                    help="trials of the closed-loop section (0 skips it)")
-    b.add_argument("--closed-loop-steps", type=_positive_int, default=600)
+    b.add_argument("--closed-loop-steps", type=positive_int, default=600)
     b.add_argument("--scaling", default="100,1000,10000,100000",
                    help="trial counts of the closed-loop scaling runs (comma-separated, or 'none')")
     b.add_argument("--tuning-horizon", type=_nonnegative_seconds, default=0.0,
                    help="seconds of the tuner's gradient-vs-forward section (60: the tuning issue's size; 0 skips it)")
-    b.add_argument("--tuning-trials", type=_positive_int, default=64)
-    b.add_argument("--tuning-repeats", type=_positive_int, default=12,
+    b.add_argument("--tuning-trials", type=positive_int, default=64)
+    b.add_argument("--tuning-repeats", type=positive_int, default=12,
                    help="gradient steps and forward evaluations, interleaved (medians)")
     b.set_defaults(func=cmd_bench)
 
     e = sub.add_parser("export", help="serialise one agent's step functions (jax.export) for the onboard runtime")
     e.add_argument("--tuned", default=None, metavar="TUNED_JSON", help="a tuned-parameter file (circumnav tune)")
-    e.add_argument("--agents", type=_positive_int, default=3)
+    e.add_argument("--agents", type=positive_int, default=3)
     e.add_argument("--out", default="artifacts")
     e.add_argument("--rel-filter", default="modified_kf", choices=["modified_kf", "classical_kf", "bias_compensated_kf"])
     e.add_argument("--target-filter", default="ci_dkf", choices=["ci_dkf", "event_dkf", "always_fuse_dkf", "local_kf"])
@@ -177,7 +178,7 @@ def build_parser() -> argparse.ArgumentParser:
     si.add_argument("--px4", default=None, metavar="PATH",
                     help="a PX4 SITL build (bin/px4 + etc/) or the directory with px4-sih.tar.xz (default: "
                          "$CIRCUMNAV_PX4, then ../shared/px4-sitl in a checkout)")
-    si.add_argument("--agents", type=_positive_int, default=3)
+    si.add_argument("--agents", type=positive_int, default=3)
     si.add_argument("--duration", type=float, default=60.0, help="seconds of formation flight (real time)")
     si.add_argument("--fail-slot", type=int, default=2, help="the agent that fails (default 2)")
     si.add_argument("--fail-at", type=float, default=None, help="seconds after the start (default: half the run)")
@@ -189,7 +190,7 @@ def build_parser() -> argparse.ArgumentParser:
     si.set_defaults(func=cmd_sitl)
 
     bo = sub.add_parser("bench-onboard", help="per-agent step latency and loop jitter of the onboard runtime (10 Hz)")
-    bo.add_argument("--agents", type=_positive_int, default=3)
+    bo.add_argument("--agents", type=positive_int, default=3)
     bo.add_argument("--seconds", type=float, default=30.0)
     bo.add_argument("--tuned", default=None, metavar="TUNED_JSON", help="a tuned-parameter file")
     bo.add_argument("--no-realtime", action="store_true", help="the default scheduler instead of SCHED_FIFO")
@@ -217,13 +218,6 @@ def build_parser() -> argparse.ArgumentParser:
     commands_data.add_parsers(sub)  # import-flight, log export
     commands_sweeps.add_parsers(sub)  # sweep-study
     return p
-
-
-def _positive_int(v: str) -> int:
-    i = int(v)
-    if i < 1:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {v}")
-    return i
 
 
 def _nonnegative_seconds(v: str) -> float:
