@@ -10,6 +10,7 @@ export (:mod:`circumnav_jax.agent.export`) compiles them for one agent.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 from circumnav_jax.agent.messages import AgentCommand, AgentState, Inbox, Message, OwnMeasurements
@@ -50,6 +51,22 @@ def _pick(table, idx):
         term = jnp.where(idx == t, table[t], jnp.zeros((), table.dtype))
         out = term if out is None else (out | term if table.dtype == bool else out + term)
     return out
+
+
+def _stored_tables(phase_table, phase_age, one):
+    """The relayed phase table and its ages, unchanged in value, computed once and stored
+    (:func:`~circumnav_jax.numerics.adjoint.keep`): the neighbours' predicted phases, their
+    liveness and the next state all read them, and XLA's CPU fusion otherwise recomputes the
+    relay (M candidates per entry) inside each of those kernels. The ages are integers: they
+    are stored as float64, exactly, when float64 is on; otherwise only the table is stored.
+    Measured (closed loop, one core, both in one process): N = 3 1.03x, N = 4 1.07x, N = 5
+    1.05x, N = 6 1.16x; the table alone 1.02x at N = 6. Values unchanged but for FMA
+    contraction at the kernel boundaries (bit for bit in the benchmark's loop)."""
+    phase_table = adjoint.keep(phase_table, one)
+    if jax.config.jax_enable_x64:
+        (age,) = adjoint.keep((phase_age.astype(jnp.float64),), one)
+        phase_age = age.astype(phase_age.dtype)
+    return phase_table, phase_age
 
 
 def agent_predict(state: AgentState, meas: OwnMeasurements, index, dkf_filter: TargetFilter, dkfp: DkfParams):
@@ -153,6 +170,7 @@ def agent_update(state: AgentState, prior, meas: OwnMeasurements, inbox: Inbox, 
     own = _slot(best_age, index)
     phase_age = jnp.where(own, 0, jnp.minimum(best_age, big))
     phase_table = jnp.where(own, state.theta, best_th)
+    phase_table, phase_age = _stored_tables(phase_table, phase_age, one)
     known = phase_age < timeout_steps
     n_live = jnp.sum(known, axis=0)
     dtheta = 2.0 * jnp.pi * dt / cp.period

@@ -13,13 +13,14 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from circumnav_jax.control import oscillator
 from circumnav_jax.control.params import ControlParams
 from circumnav_jax.numerics import vecmath
 
 __all__ = ["desired_xy", "desired_states", "saturate_xy", "saturate", "formation_control_xy", "formation_control"]
 
 
-def desired_xy(theta, params: ControlParams, dt: float):
+def desired_xy(theta, params: ControlParams, dt: float, store: bool = False):
     """(p*_x, p*_y, v*_x, v*_y) for phases theta of any shape (eq:desired_pos_i0; v*_i0 =
     (R_Delta_theta - I) p*_i0 / dt, DESIGN pitfall 7).
 
@@ -27,10 +28,11 @@ def desired_xy(theta, params: ControlParams, dt: float):
       theta: phases theta_i of any shape S (rad).
       params: :class:`ControlParams`; reads rho (m) and period (s), broadcast with S.
       dt: filter period Delta t (s).
+      store: compute sin and cos of theta once and store them (:func:`vecmath.sincos`).
     Returns:
       4 arrays of shape S: p*_x, p*_y (m), v*_x, v*_y (m/s).
     """
-    s_th, c_th = vecmath.sincos(theta)
+    s_th, c_th = vecmath.sincos(theta, store)
     px, py = params.rho * c_th, params.rho * s_th
     dtheta = 2.0 * jnp.pi * dt / params.period
     c, s = jnp.cos(dtheta) - 1.0, jnp.sin(dtheta)
@@ -113,8 +115,9 @@ def formation_control_xy(theta_i, theta_j, alive_j, p_i0, v_i0, p_ij, v_ij, para
       pairs (u, u1 before saturation, u2 before saturation).
       Each a pair (x, y) of shape A (m/s^2): u = s(U1, u1) + s(U2, u2) + (R_Delta_theta - I) v*_i0 / dt.
     """
-    psx, psy, vsx, vsy = desired_xy(theta_i, params, dt)
-    pjx, pjy, vjx, vjy = desired_xy(theta_j, params, dt)
+    store = theta_j.shape[0] >= oscillator.STORE_SINCOS_FROM
+    psx, psy, vsx, vsy = desired_xy(theta_i, params, dt, store)
+    pjx, pjy, vjx, vjy = desired_xy(theta_j, params, dt, store)
     w = alive_j.astype(jnp.result_type(p_i0[0]))
     e_px = (p_i0[0] - psx) + jnp.sum(w * (p_ij[0] - (psx - pjx)), 0)
     e_py = (p_i0[1] - psy) + jnp.sum(w * (p_ij[1] - (psy - pjy)), 0)

@@ -18,6 +18,14 @@ from circumnav_jax.control.params import ControlParams
 from circumnav_jax.numerics import vecmath
 from circumnav_jax.numerics.angles import wrap_angle
 
+# From this many neighbour slots (M = N - 1) the phases' sine and cosine are computed once and
+# stored (vecmath.sincos(store=True)) in the oscillator and the formation controller, rather
+# than recomputed inside every kernel that reads them, as XLA's CPU fusion does. Measured
+# (docs/design.md, "Speed on CPU"; closed loop, one core, both variants in one process):
+# N = 3 0.91-0.94x, N = 4 0.94x, N = 5 1.14x, N = 6 1.27x. The values are unchanged but for
+# FMA contraction at the new kernel boundaries (bit for bit in the benchmark's loop).
+STORE_SINCOS_FROM = 4
+
 __all__ = ["oscillator_gains", "oscillator_step"]
 
 
@@ -69,8 +77,9 @@ def oscillator_step(theta_i, theta_j, alive_j, n_live, params: ControlParams, dt
     n_max = theta_j.shape[0] + 1
     # sin(l d), d = theta_i - theta_j, from the phases' sin and cos (those of the desired
     # states) by the angle-difference formula and sin((l+1) d) = 2 cos d sin(l d) - sin((l-1) d)
-    si, ci = vecmath.sincos(theta_i)
-    sj, cj = vecmath.sincos(theta_j)
+    store = theta_j.shape[0] >= STORE_SINCOS_FROM
+    si, ci = vecmath.sincos(theta_i, store)
+    sj, cj = vecmath.sincos(theta_j, store)
     sin_d, cos_d = si * cj - ci * sj, ci * cj + si * sj  # (M,) + A
     coupling = 0.0
     sin_prev, sin_l = jnp.zeros_like(sin_d), sin_d

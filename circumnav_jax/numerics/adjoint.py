@@ -37,7 +37,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-__all__ = ["barrier", "keep", "runtime_one"]
+__all__ = ["barrier", "keep", "keep_finite", "runtime_one"]
 
 
 def _is_float(x) -> bool:  # a traced or device float array (Python and NumPy constants have no cotangent)
@@ -103,6 +103,15 @@ def keep(tree, one):
     copies and 800 without. x / 1 is exact; the values move only in the last bits, where
     FMA contraction follows the kernel boundaries. ``one`` None: a no-op."""
     return _on_float_leaves(_keep, tree, one)
+
+
+def keep_finite(*xs):
+    """``xs`` unchanged in value, each computed once and stored (as :func:`keep`), with the
+    divisor made from the value itself: x / (1 + 0 x), exactly x wherever x is finite or NaN
+    (an infinity would become NaN: only for values that are never infinite), as is its
+    tangent. For a shared intermediate with no runtime 1 at hand (the sine and cosine of
+    :func:`~circumnav_jax.numerics.vecmath.sincos`). Returns a tuple."""
+    return tuple(_keep((x,), 1.0 + 0.0 * jax.lax.stop_gradient(x))[0] if _is_float(x) else x for x in xs)
 
 
 def runtime_one(x):

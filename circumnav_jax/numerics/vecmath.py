@@ -27,6 +27,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from circumnav_jax.numerics import adjoint
+
 __all__ = ["sincos", "sincos_2pi", "log"]
 
 # sin r = r sum_k (-1)^k r^2k / (2k+1)!, cos r = sum_k (-1)^k r^2k / (2k)! on |r| <= pi/4:
@@ -66,16 +68,22 @@ def _mod4(k):
     return k - 4.0 * jnp.floor(0.25 * k)
 
 
-def sincos(x):
+def sincos(x, store: bool = False):
     """(sin x, cos x) elementwise (float64 or float32); NaN for inf, NaN and |x| > 2^52
-    (float64) resp. 2^23 (float32), where the reduction has no correct bit left."""
+    (float64) resp. 2^23 (float32), where the reduction has no correct bit left.
+
+    ``store``: compute each of sin and cos once and store it
+    (:func:`~circumnav_jax.numerics.adjoint.keep_finite`; the values are exactly the same),
+    for callers whose many kernels read them: XLA's CPU fusion otherwise copies the whole
+    reduction and both polynomials into every one (see the callers for when it pays)."""
     x = jnp.asarray(x)
     dtype = x.dtype
     k = jnp.round(x * dtype.type(2.0 / np.pi))
     r = ((x - k * dtype.type(_P1)) - k * dtype.type(_P2)) - k * dtype.type(_P3)
     r = jnp.where(jnp.abs(x) <= dtype.type(1.0 / np.finfo(dtype).eps), r, dtype.type(np.nan))
     s, c = _sincos_reduced(r, dtype)
-    return _quadrant(s, c, _mod4(k))
+    s, c = _quadrant(s, c, _mod4(k))
+    return adjoint.keep_finite(s, c) if store else (s, c)
 
 
 def sincos_2pi(u):
