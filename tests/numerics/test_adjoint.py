@@ -54,6 +54,29 @@ def test_keep_is_the_identity_with_the_same_derivatives():
     assert " divide(" in jax.jit(_g).lower(x, one).compile().as_text()
 
 
+def test_keep_finite_is_the_identity_with_the_same_derivatives():
+    """adjoint.keep_finite (the divisor 1 + 0 x made from the value itself): finite values and
+    NaN exactly unchanged, the same reverse- and forward-mode derivatives, non-float leaves
+    passed through, and the division survives compilation."""
+    x = jnp.asarray(np.array([-2.0, -0.5, 0.0, 1e-300, 3.0, 1e300, np.nan]))
+
+    def h(v, store):
+        a = jnp.sin(v) * v
+        b = adjoint.keep_finite(a, v > 0)[0] if store else a
+        return jnp.nansum(b ** 2)
+
+    (a_kept, flag) = adjoint.keep_finite(jnp.sin(x) * x, x > 0)
+    np.testing.assert_array_equal(np.asarray(a_kept), np.asarray(jnp.sin(x) * x))  # NaN where NaN
+    assert flag.dtype == jnp.bool_
+    fin = x[:-1]
+    assert float(h(fin, True)) == float(h(fin, False))
+    np.testing.assert_array_equal(np.asarray(jax.grad(h)(fin, True)), np.asarray(jax.grad(h)(fin, False)))
+    t = jnp.cos(fin)
+    np.testing.assert_array_equal(np.asarray(jax.jvp(lambda v: h(v, True), (fin,), (t,))[1]),
+                                  np.asarray(jax.jvp(lambda v: h(v, False), (fin,), (t,))[1]))
+    assert " divide(" in jax.jit(lambda v: h(v, True)).lower(fin).compile().as_text()
+
+
 def test_keep_stops_the_copies_in_the_relative_filter():
     """The modified KF's step on a batch, compiled with and without the forward stores: with
     them XLA no longer copies the Kalman update into every output kernel, so the step has

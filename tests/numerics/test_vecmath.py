@@ -157,6 +157,22 @@ def test_sincos_non_finite_and_too_large_give_nan(dtype):
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
+def test_sincos_store_changes_no_value(dtype):
+    """sincos(x, store=True) (each of sin and cos computed once and stored): bit for bit the
+    values of store=False, NaN where they are NaN, and the same derivative up to the last
+    bits (FMA contraction follows the kernel boundaries: within 4 eps of values of order 1)."""
+    rng = np.random.default_rng(4)
+    x = np.concatenate([rng.uniform(-50, 50, 997), [np.inf, -np.inf, np.nan, 2.0 * LIMIT[dtype], 0.0]]).astype(dtype)
+    for f in (jax.jit(lambda v: vecmath.sincos(v, True)), jax.jit(jax.vmap(lambda v: vecmath.sincos(v, True)))):
+        for a, b in zip(f(jnp.asarray(x)), jax.jit(vecmath.sincos)(jnp.asarray(x))):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    xs = jnp.asarray(x[:997])
+    g = [np.asarray(jax.jit(jax.vmap(jax.grad(lambda v, s=s: vecmath.sincos(v, s)[0] * vecmath.sincos(v, s)[1])))(xs))
+         for s in (True, False)]
+    np.testing.assert_allclose(g[0], g[1], rtol=0, atol=4 * np.finfo(dtype).eps)
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
 def test_sincos_2pi_exact_reduction_for_every_finite_u(dtype):
     """sincos_2pi(u) = (sin 2 pi u, cos 2 pi u) of the float u within 4 eps absolute for every
     finite u (the reference reduces u mod 1 exactly first), also |u| > max / 4 where 4 u would

@@ -199,3 +199,28 @@ def test_the_autopilot_response_is_a_first_order_lag_of_the_command(tau, gain):
     np.testing.assert_allclose(a[1:], want, atol=1e-9 * scale)
     if tau == 0.0:
         np.testing.assert_allclose(a, u[:-1], atol=1e-9 * scale)
+
+
+def test_the_forward_stores_at_five_agents_change_no_value(monkeypatch):
+    """The closed loop at N = 5, where the phases' sine and cosine and the relayed phase
+    tables are stored once (control.oscillator.STORE_SINCOS_FROM, agent.phases._stored_tables),
+    against the same loop with neither: the benchmark's three running sums agree to 1e-12
+    relative (only FMA contraction at the kernel boundaries may move the last bits)."""
+    from circumnav_jax.agent import phases
+    from circumnav_jax.bench.closed_loop import _reduce, closed_loop_case
+    from circumnav_jax.control import oscillator
+
+    sc, params, clp = closed_loop_case(5, 20, np.float64)
+    keys = trial_keys(jax.random.PRNGKey(2), 0, 4)
+    red = (jnp.zeros(3), _reduce(clp.control.rho))
+
+    def sums():
+        return np.asarray(jax.jit(lambda k, p, c: cl.simulate_closed_loop(k, sc, p, c, reduce=red)[0])(
+            keys, params, clp))
+
+    shipped = sums()
+    monkeypatch.setattr(oscillator, "STORE_SINCOS_FROM", 10 ** 6)
+    monkeypatch.setattr(phases, "_stored_tables", lambda table, age, one: (table, age))
+    plain = sums()
+    assert np.all(np.isfinite(shipped)) and np.all(shipped[:, 2] > 0)
+    np.testing.assert_allclose(shipped, plain, rtol=1e-12, atol=0)
