@@ -58,7 +58,7 @@ def test_keep_finite_is_the_identity_with_the_same_derivatives():
     """adjoint.keep_finite (the divisor 1 + 0 x made from the value itself): finite values and
     NaN exactly unchanged, the same reverse- and forward-mode derivatives, non-float leaves
     passed through, and the division survives compilation."""
-    x = jnp.asarray(np.array([-2.0, -0.5, 0.0, 1e-300, 3.0, 1e300, np.nan]))
+    x = jnp.asarray(np.array([-2.0, -0.5, 0.0, 1e-300, 3.0, 1e150, np.nan]))  # all finite through h
 
     def h(v, store):
         a = jnp.sin(v) * v
