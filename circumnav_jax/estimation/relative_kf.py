@@ -12,7 +12,8 @@ Three filters share one step with static switches:
 State x_ij = [p_ij, v_ij] (relative position and velocity, planar, globally aligned
 axes). Each filter is an ``init`` / ``step`` pair of pure functions, written for one
 unbatched pair and vmapped by the caller; the covariance update is the Joseph form of
-eq:correctKFM, written symmetric (``relative_kf_equations.joseph_update``). Matrices are
+eq:correctKFM, written symmetric and run one measurement row at a time (Sigma is diagonal;
+``relative_kf_equations.sequential_update``). Matrices are
 written out as scalar expressions (:mod:`circumnav_jax.numerics.smallmat`) so the block structure of
 H = [[delta', 0], [0, dt I]] costs nothing and vmapped trials fuse.
 
@@ -28,7 +29,7 @@ from typing import Callable, NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from circumnav_jax.estimation.relative_kf_equations import _errors_in_variables_correction, joseph_update, predict
+from circumnav_jax.estimation.relative_kf_equations import _errors_in_variables_correction, predict, sequential_update
 from circumnav_jax.numerics import adjoint, smallmat
 
 __all__ = ["STATUS_OK", "STATUS_NO_PREVIOUS_RANGE", "STATUS_NONFINITE_INPUT", "RelFilterParams", "RelInputs",
@@ -322,19 +323,19 @@ def _make_flat_step(dt: float, inflate: bool, compensate: bool, keep: bool = Tru
             r0 = r0 + (sig_d[0] * (m0 * m0 + Pm[0][0]) + sig_d[1] * (m1 * m1 + Pm[1][1])
                        + 0.5 * (sig_d[0] * sig_d[0] + sig_d[1] * sig_d[1]))
         r0, z[0] = store((r0, z[0]), one)  # the measurement's other entries are one operation of the inputs
-        R = [[r0, smallmat.ZERO, smallmat.ZERO], [smallmat.ZERO, sig[1], smallmat.ZERO], [smallmat.ZERO, smallmat.ZERO, sig[2]]]
-        xs, Ps, innov, S, Si = joseph_update(xb, Pm, z, H, R, one, keep)
+        # Sigma is diagonal: the rows one at a time (sequential_update), the joint Joseph
+        # update's x and P^+ in exact arithmetic
+        xs, Ps, innov, nis, det = sequential_update(xb, Pm, z, H, [r0, sig[1], sig[2]], lambda t: store(t, one))
         if compensate:
             xs, Ps = _errors_in_variables_correction(xs, Ps, dl, [sig_d[0], sig_d[1]], r0, lambda t: store(t, one))
-        nis = smallmat.quad_form(innov, Si)
+        R = [[r0, smallmat.ZERO, smallmat.ZERO], [smallmat.ZERO, sig[1], smallmat.ZERO], [smallmat.ZERO, smallmat.ZERO, sig[2]]]
+        S = smallmat.symmetrize_upper(smallmat.add(smallmat.mm(H, smallmat.mm(Pm, smallmat.T(H))), R))  # for RelInfo
 
         x_new = tuple(jnp.where(valid, a, b) for a, b in zip(xs, xb))
         P_new = tuple(jnp.where(valid, Ps[i][j], Pm[i][j]) for i, j in _UPPER)
         status = jnp.where(
             ~finite_now, STATUS_NONFINITE_INPUT, jnp.where(have_prev, STATUS_OK, STATUS_NO_PREVIOUS_RANGE)
         ).astype(jnp.int32)
-        det = (S[0][0] * (S[1][1] * S[2][2] - S[1][2] * S[1][2]) - S[0][1] * (S[0][1] * S[2][2] - S[1][2] * S[0][2])
-               + S[0][2] * (S[0][1] * S[1][2] - S[1][1] * S[0][2]))
         logdet = jnp.log(jnp.where(valid, det, 1.0))
         info = RelInfo(
             innovation=jnp.where(valid[..., None], jnp.stack(innov, axis=-1), 0.0),

@@ -2,7 +2,9 @@
 
 * :func:`predict` -- eq:predictKFM, xbar = A xhat + B u, P^- = A P^+ A' + Q;
 * :func:`joseph_update` -- eq:correctKFM in Joseph form, written symmetric
-  (:func:`joseph_posterior`);
+  (:func:`joseph_posterior`), for any measurement covariance;
+* :func:`sequential_update` -- the same update for a diagonal one, one measurement row at a
+  time (what the relative filters run);
 * :func:`_errors_in_variables_correction` -- the bias-compensation step of the
   bias-compensated KF (:func:`~circumnav_jax.estimation.relative_kf.bias_compensated_kf`).
 
@@ -17,7 +19,7 @@ import jax.numpy as jnp
 
 from circumnav_jax.numerics import adjoint, smallmat
 
-__all__ = ["predict", "joseph_update", "joseph_posterior"]
+__all__ = ["predict", "joseph_update", "joseph_posterior", "sequential_update"]
 
 
 def predict(x, P, u, q, dt):
@@ -91,6 +93,71 @@ def joseph_update(xb, Pm, z, H, R, cotangent_one=None, keep: bool = True):
     innov = [z[m] - smallmat.mm(H, smallmat.vec(xb))[m][0] for m in range(3)]
     xs = [xb[i] + smallmat.mm(K, smallmat.vec(innov))[i][0] for i in range(4)]
     return xs, joseph_posterior(Pm, PHt, K, S, lambda G: store(G, cotangent_one)), innov, S, Si
+
+
+def sequential_update(xb, Pm, z, H, r, store=None):
+    """eq:correctKFM in Joseph form for a diagonal Sigma, one measurement row at a time.
+
+    With Sigma = diag(r_0, .., r_{m-1}) the rows of z = H x + mu are independent, and
+    updating with them one after the other is the joint update (sequential processing:
+    Bar-Shalom, Li and Kirubarajan, "Estimation with Applications to Tracking and
+    Navigation", Sec. 7.2; Grewal and Andrews, "Kalman Filtering", Sec. 6.5): the same
+    xhat and P^+ as eq:correctKFM in exact arithmetic. Row m, with h the m-th row of H and x,
+    P what the rows before it left:
+
+        s = h P h' + r_m,  K = P h' / s,  nu = z_m - h x,  x <- x + K nu,
+        P <- P - (K g' + g K'),  g = P h' - K s / 2    (:func:`joseph_posterior` with m = 1),
+
+    the Joseph form of each scalar update, so each keeps its first-order insensitivity to an
+    error in K. The joint update's NIS and log-determinant are sums over the rows:
+    nu' S^-1 nu = sum nu_m^2 / s_m and det S = prod s_m (the chain rule of the Gaussian
+    likelihood, nu_m the innovation against the rows before it).
+
+    Why rows: each scalar update needs no matrix inverse and its P^+ entries read five
+    values, where the joint update's read the twelve entries of K and G (every entry of K
+    depends on all of S^-1). The relative filters run 1.3-1.44x faster this way, pinned to
+    one core (docs/design.md "Speed on CPU").
+
+    ``store``: None, or a function storing a tuple of leaves once (:func:`adjoint.keep`);
+    with it the first row stores K, g and its P (its h, the measured delta, is data: every
+    entry of what follows reads them) and every other row but the last its P (the last
+    row's P is the step's output).
+
+    Args:
+      xb: n leaves, the prior xbar.
+      Pm: n x n nested list, the prior P^- (symmetric).
+      z: m leaves, the measurement.
+      H: m x n nested list, the measurement matrix (leaves or ``smallmat.ZERO``).
+      r: m leaves (or scalars), the diagonal of Sigma, each > 0.
+      store: None, or a function of a tuple of leaves returning them stored.
+    Returns:
+      (xhat: n leaves, P^+: n x n nested list (exactly symmetric), innovation: m leaves
+      z - H xbar (against the prior, as the joint update's), nis: nu' S^-1 nu,
+      det: det S, with S = H P^- H' + Sigma).
+    """
+    keep = (lambda t: t) if store is None else store
+    n, m = len(xb), len(z)
+    innov = [z[a] - smallmat.mm([H[a]], smallmat.vec(xb))[0][0] for a in range(m)]
+    x, P = list(xb), [row[:] for row in Pm]
+    nis, det = 0.0, 1.0
+    for a in range(m):
+        h = H[a]
+        Ph = [smallmat.mm([P[i]], smallmat.vec(h))[0][0] for i in range(n)]
+        s = smallmat.mm([h], smallmat.vec(Ph))[0][0] + r[a]
+        si = 1.0 / s
+        K = [Ph[i] * si for i in range(n)]
+        first, last = a == 0, a == m - 1
+        if first:
+            K = list(keep(tuple(K)))
+        nu = z[a] - smallmat.mm([h], smallmat.vec(x))[0][0]
+        x = [x[i] + K[i] * nu for i in range(n)]
+        P = joseph_posterior(P, [[v] for v in Ph], [[v] for v in K], [[s]],
+                             (lambda G: [[v] for v in keep(tuple(g[0] for g in G))]) if first else None)
+        if not last:
+            P = smallmat.sym_from_upper(keep(smallmat.upper(P)), n)
+        nis = nis + nu * nu * si
+        det = det * s
+    return x, P, innov, nis, det
 
 
 def joseph_posterior(Pm, PHt, K, S, store_g=None):
