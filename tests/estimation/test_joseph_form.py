@@ -73,3 +73,58 @@ def test_joseph_update_matches_textbook_kalman_update():
     K = P @ H.T @ np.linalg.inv(S_)
     np.testing.assert_allclose(np.array(xs, float), xb + K @ (z - H @ xb), rtol=1e-12)
     np.testing.assert_allclose(np.array(Ps, float), P - K @ S_ @ K.T, rtol=0, atol=1e-12 * np.abs(P).max())
+
+
+def _sequential_case(seed):
+    """The relative filters' structure with a random prior, delta, Sigma and measurement."""
+    from circumnav_jax.numerics import smallmat
+
+    P, _, _, _, _ = _case(seed)
+    rng = np.random.default_rng(300 + seed)
+    dt, dl = 0.1, rng.normal(size=2)
+    r = rng.uniform(0.001, 0.1, 3)
+    H = np.array([[dl[0], dl[1], 0, 0], [0, 0, dt, 0], [0, 0, 0, dt]])
+    xb, z = rng.normal(size=4), rng.normal(size=3)
+    Z = smallmat.ZERO
+    Hn = [[dl[0], dl[1], Z, Z], [Z, Z, dt, Z], [Z, Z, Z, dt]]
+    return P, H, np.diag(r), xb, z, Hn
+
+
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("stored", [False, True])
+def test_sequential_update_is_the_joint_update(seed, stored):
+    """sequential_update (one row at a time, Sigma diagonal) against the joint textbook update
+    with the optimal gain: x, P^+, the innovation against the prior, the NIS nu' S^-1 nu and
+    det S; with and without the stores (an identity here). Tolerance as the module's: the
+    rows' rounding is O(1) products, a wrong term would be O(1) off."""
+    from circumnav_jax.estimation.relative_kf_equations import sequential_update
+
+    P, H, R, xb, z, Hn = _sequential_case(seed)
+    store = (lambda t: tuple(t)) if stored else None
+    xs, Ps, innov, nis, det = sequential_update(list(xb), _lists(P), list(z), Hn, list(np.diag(R)), store)
+    S = H @ P @ H.T + R
+    K = P @ H.T @ np.linalg.inv(S)
+    nu = z - H @ xb
+    np.testing.assert_allclose(np.array(xs, float), xb + K @ nu, rtol=0, atol=1e-12 * np.abs(xb + K @ nu).max())
+    got = np.array(Ps, float)
+    np.testing.assert_allclose(got, P - K @ S @ K.T, rtol=0, atol=1e-12 * np.abs(P).max())
+    assert np.array_equal(got, got.T)
+    np.testing.assert_allclose(np.array(innov, float), nu, rtol=1e-14, atol=0)
+    np.testing.assert_allclose(float(nis), nu @ np.linalg.solve(S, nu), rtol=1e-11)
+    np.testing.assert_allclose(float(det), np.linalg.det(S), rtol=1e-11)
+
+
+def test_sequential_update_of_an_invalid_row_changes_nothing():
+    """delta = 0 makes the range row's h zero (the flat step's sanitised invalid step): that row
+    leaves x and P as they were, and the velocity rows update as alone."""
+    from circumnav_jax.estimation.relative_kf_equations import sequential_update
+    from circumnav_jax.numerics import smallmat
+
+    P, H, R, xb, z, Hn = _sequential_case(1)
+    Z = smallmat.ZERO
+    Hn[0] = [0.0, 0.0, Z, Z]
+    xs, Ps, _, _, _ = sequential_update(list(xb), _lists(P), list(z), Hn, list(np.diag(R)))
+    Hv, Rv = H[1:], R[1:, 1:]
+    Kv = P @ Hv.T @ np.linalg.inv(Hv @ P @ Hv.T + Rv)
+    np.testing.assert_allclose(np.array(xs, float), xb + Kv @ (z[1:] - Hv @ xb), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np.array(Ps, float), P - Kv @ Hv @ P, rtol=0, atol=1e-12 * np.abs(P).max())
