@@ -430,7 +430,10 @@ def bias_compensated_kf(dt: float = 0.1) -> RelativeFilter:
        x_s, P_s = Lambda^-1 are the ordinary Joseph-form update with R = diag(r,
        Sigma*_1, Sigma*_2) and E = [I_2, 0] selects p. By Woodbury,
        P_bc = P_s + C W C',  C = P_s E',  W = (r Sigma^-1 - P_s,pp)^-1 = (r I - Sigma P_s,pp)^-1 Sigma,
-       x_bc = x_s + P_bc E' Sigma (p_s - delta) / r.
+       x_bc = x_s + P_bc E' Sigma (p_s - delta) / r;
+       computed as the two rows of a Kalman update with the measurement delta of the
+       position and the covariance -r Sigma^-1, which is what the normal equations say in
+       information form (``relative_kf_equations._errors_in_variables_correction``).
        The correction removes the expected shrinkage each step; over many steps the
        accumulated information sum(delta delta' - Sigma)/r is unbiased for
        sum(delta* delta*')/r. If r I - Sigma P_pp approached singular (large P with large

@@ -196,21 +196,25 @@ def _stored_symmetric(A, store, one):
 def _errors_in_variables_correction(xs, Ps, delta, sig_d, r0, store=None):
     """Bias-compensation step of :func:`~circumnav_jax.estimation.relative_kf.bias_compensated_kf` (see its docstring).
 
-    P_bc = P_s + C W C',  W = (r0 I - Sigma P_pp)^-1 Sigma,  C = P_s[:, :2],
-    x_bc = x_s + P_bc[:, :2] Sigma (p_s - delta) / r0,
-    with Sigma damped by gamma = min(1, r0 / (2 lambda_max(Sigma P_pp))) so that
-    r0 I - Sigma P_pp stays well conditioned (gamma = 1 in all the paper's set-ups).
+    Lambda_bc = Lambda_s - E' Sigma E / r0 and Lambda_bc x_bc = Lambda_s x_s - E' Sigma delta / r0
+    (Lambda = P^-1, E = [I_2, 0]) is the information form of a Kalman update of (x_s, P_s)
+    with the measurement delta of the position and the covariance -r0 Sigma^-1. Sigma is
+    diagonal, so it runs as two scalar rows (as :func:`sequential_update`), row k with
+    w = Sigma_kk / r0 and the k-th column c of P:
+
+        K = w c / (w P_kk - 1),  x <- x + K (delta_k - x_k),  P <- P - (K c' + c K') / 2,
+
+    the same P_bc = P_s + C W C' (C = P_s E', W = (r0 I - Sigma P_s,pp)^-1 Sigma, Woodbury) and
+    x_bc = x_s + P_bc E' Sigma (p_s - delta) / r0 in exact arithmetic; w = 0 (Sigma_kk = 0)
+    leaves both as they were, exactly. Sigma is damped by gamma = min(1, r0 / (2
+    lambda_max(Sigma P_pp))), so that r0 I - Sigma P_pp stays well conditioned: the rows'
+    pivots 1 - w P_kk are at least 1/2 (gamma = 1 in all the paper's set-ups).
 
     ``store``: None, or a function storing a tuple of leaves once (:func:`adjoint.keep`); with
-    it C (the 7 distinct entries of P_s[:, :2]), the damped Sigma, W and C W are stored, which
-    every entry of P_bc reads (2.2x pinned to one core, docs/design.md "Speed on CPU":
-    without them XLA recomputed the Joseph posterior's first two columns inside each of
-    P_bc's kernels)."""
+    it the first row's K and P are stored, which everything after reads (the rows ran the
+    bias-compensated KF 1.1x faster than the Woodbury form with its stores, pinned to one
+    core, docs/design.md "Speed on CPU")."""
     keep = (lambda t: t) if store is None else store
-    Ps = [row[:] for row in Ps]
-    ents = ((0, 0), (0, 1), (1, 1), (0, 2), (1, 2), (0, 3), (1, 3))
-    for (i, j), v in zip(ents, keep(tuple(Ps[i][j] for i, j in ents))):
-        Ps[i][j] = Ps[j][i] = v
     Ppp = [[Ps[0][0], Ps[0][1]], [Ps[1][0], Ps[1][1]]]
     # lambda_max of Sigma P_pp (real, >= 0: a product of two PSD matrices)
     SP = [[sig_d[0] * Ppp[0][0], sig_d[0] * Ppp[0][1]], [sig_d[1] * Ppp[1][0], sig_d[1] * Ppp[1][1]]]
@@ -222,17 +226,16 @@ def _errors_in_variables_correction(xs, Ps, delta, sig_d, r0, store=None):
     lam = 0.5 * (tr + jnp.where(pos, jnp.sqrt(jnp.where(pos, disc, 1.0)), 0.0))
     damp = 2.0 * lam > r0
     gamma = jnp.where(damp, r0 / (2.0 * jnp.where(damp, lam, 1.0)), 1.0)
-    s = keep([gamma * sig_d[0], gamma * sig_d[1]])
-    Aw = [[r0 - s[0] * Ppp[0][0], -s[0] * Ppp[0][1]], [-s[1] * Ppp[1][0], r0 - s[1] * Ppp[1][1]]]
-    Ai = smallmat.inv2(Aw)
-    W = [[Ai[0][0] * s[0], Ai[0][1] * s[1]], [Ai[1][0] * s[0], Ai[1][1] * s[1]]]
-    W = smallmat.sym_from_upper(keep((W[0][0], 0.5 * (W[0][1] + W[1][0]), W[1][1])), 2)
-    C = [[Ps[i][0], Ps[i][1]] for i in range(4)]
-    CW = keep(smallmat.mm(C, W))
-    Pbc = [[None] * 4 for _ in range(4)]
-    for i in range(4):
-        for j in range(i, 4):
-            Pbc[i][j] = Pbc[j][i] = Ps[i][j] + CW[i][0] * C[j][0] + CW[i][1] * C[j][1]
-    g = [s[0] * (xs[0] - delta[0]) / r0, s[1] * (xs[1] - delta[1]) / r0]
-    xbc = [xs[i] + Pbc[i][0] * g[0] + Pbc[i][1] * g[1] for i in range(4)]
-    return xbc, Pbc
+    x, P = list(xs), [row[:] for row in Ps]
+    for k in range(2):
+        w = gamma * sig_d[k] / r0
+        c = [P[i][k] for i in range(4)]
+        f = w / (w * P[k][k] - 1.0)
+        K = [c[i] * f for i in range(4)]
+        if k == 0:
+            K = list(keep(tuple(K)))
+        nu = delta[k] - x[k]
+        x = [x[i] + K[i] * nu for i in range(4)]
+        u = tuple(P[i][j] - 0.5 * (K[i] * c[j] + c[i] * K[j]) for i in range(4) for j in range(i, 4))
+        P = smallmat.sym_from_upper(keep(u) if k == 0 else u, 4)
+    return x, P

@@ -78,16 +78,17 @@ def test_keep_finite_is_the_identity_with_the_same_derivatives():
 
 
 @pytest.mark.parametrize("filt, inflate, compensate, bound", [("modified_kf", True, False, 0.7),
-                                                               ("bias_compensated_kf", False, True, 0.4)])
+                                                               ("bias_compensated_kf", False, True, 0.6)])
 def test_keep_stops_the_copies_in_the_relative_filter(filt, inflate, compensate, bound):
     """A relative filter's step on a batch, compiled with and without the forward stores: with
     them XLA no longer copies the Kalman update into every output kernel, so the step has
     far fewer arithmetic operations (without them it would be the same count, a ratio of 1).
-    Measured with the rows of the update one at a time (sequential_update): the modified KF
-    611 against 996, the bias-compensated KF 937 against 2,807. Before, with the joint
-    update: 694 against 1,390 (the product-form Joseph update before that: 816 against
-    1,834); the bias-compensated KF 1,018 against 3,442 (1,650 before its correction stored
-    C, the damped Sigma, W and C W: its P_bc kernels recomputed the posterior's first two
+    Measured with the rows of the update one at a time (sequential_update, and the
+    bias-compensated KF's correction as two rows): the modified KF 611 against 996, the
+    bias-compensated KF 979 against 1,980. Before, with the joint update: 694 against 1,390
+    (the product-form Joseph update before that: 816 against 1,834); the bias-compensated
+    KF 1,018 against 3,442 with its Woodbury correction (1,650 before that stored C, the
+    damped Sigma, W and C W: its P_bc kernels recomputed the posterior's first two
     columns)."""
     from circumnav_jax.estimation import relative_kf as rk
     from circumnav_jax.sim.scenario import default_params
