@@ -115,8 +115,8 @@ def sequential_update(xb, Pm, z, H, r, store=None):
 
     Why rows: each scalar update needs no matrix inverse and its P^+ entries read five
     values, where the joint update's read the twelve entries of K and G (every entry of K
-    depends on all of S^-1). The relative filters run 1.3-1.44x faster this way, pinned to
-    one core (docs/design.md "Speed on CPU").
+    depends on all of S^-1). The modified KF ran 1.43x and the KF 1.33x faster this way,
+    pinned to one core (docs/design.md "Speed on CPU").
 
     ``store``: None, or a function storing a tuple of leaves once (:func:`adjoint.keep`);
     with it the first row stores K, g and its P (its h, the measured delta, is data: every

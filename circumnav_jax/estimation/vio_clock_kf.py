@@ -194,8 +194,9 @@ def _start(state: EventState, p, P_pp, params: EventParams) -> EventState:
 def _eiv_correction_array(x, P, a, sig_d, r0):
     """The errors-in-variables step of the bias-compensated KF
     (:func:`~circumnav_jax.estimation.relative_kf_equations._errors_in_variables_correction`, the same
-    correction in its Woodbury form; that one runs it as two scalar rows) on arrays: x (4,), P (4, 4), a (2,), sig_d (2,) diagonal, r0 (). Its reverse mode is an
-    order of magnitude cheaper than that of the scalar-leaf form (the noise fit differentiates it)."""
+    correction in its Woodbury form; that one runs it as two scalar rows) on arrays: x (4,),
+    P (4, 4), a (2,), sig_d (2,) diagonal, r0 (). Its reverse mode is an order of magnitude
+    cheaper than that of the scalar-leaf form (the noise fit differentiates it)."""
     Ppp = P[:2, :2]
     SP = sig_d[:, None] * Ppp
     tr = SP[0, 0] + SP[1, 1]

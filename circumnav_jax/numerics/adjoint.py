@@ -16,8 +16,8 @@ the order of the sums XLA emits can move it in the last bits.
 Where they are: in :func:`~circumnav_jax.agent.phases.agent_update` (the relative filters' and the DKF's
 outputs, the DKF prior, the neighbours' phases, the command), at the UWB links' end points
 in the closed-loop step, in the relative filters' flat step (the prior's position block, y
-and its variance, K, g and the posterior of the update's rows; C, the damped Sigma, W and C W of the
-bias-compensated KF's correction) and in the DKF update (the
+and its variance, K, g and the posterior of the update's rows; the first row's K and posterior
+of the bias-compensated KF's correction) and in the DKF update (the
 indirect priors; in the covariance intersection, the two information matrices and the
 fused information vector).
 Each takes ``one`` from its own parameters (the control radius, the process noise), so the
