@@ -69,7 +69,8 @@ def joseph_update(xb, Pm, z, H, R, cotangent_one=None, keep: bool = True):
     do not change beyond the last bits. Neither P^- H' nor S is stored: each entry of P^- H'
     is a few multiply-adds of P^- and H, cheaper to recompute where it is read than to store
     (a stored value is one kernel of its own looping over the batch), and S left to XLA ran
-    the modified KF 1.04-1.08x faster than S stored (docs/design.md "Speed on CPU").
+    the modified KF 1.04-1.08x faster than S stored, when the relative filters still ran
+    this joint update (docs/design.md "Speed on CPU"; they now run :func:`sequential_update`).
 
     The measurement dimension is fixed at 3 (z = [y, xi_x, xi_y], eq:relative_measurement_uav);
     every entry is a scalar leaf of one common (broadcast) shape S, or the structural zero
@@ -138,7 +139,7 @@ def sequential_update(xb, Pm, z, H, r, store=None):
     keep = (lambda t: t) if store is None else store
     n, m = len(xb), len(z)
     innov = [z[a] - smallmat.mm([H[a]], smallmat.vec(xb))[0][0] for a in range(m)]
-    x, P = list(xb), [row[:] for row in Pm]
+    x, P = xb, Pm  # each row builds new lists; neither is changed in place
     nis, det = 0.0, 1.0
     for a in range(m):
         h = H[a]
